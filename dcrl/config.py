@@ -1,0 +1,276 @@
+"""One typed configuration for a run: every service and the serial trainer are built from a `RunConfig`.
+
+Defaults hold the paper's setup (Section V.B and `shared/notes/hyperparameters.md`). `validate` refuses a bad value
+at start with a message that names it and says what is allowed; `from_dict` refuses unknown keys the same way, so a
+typo in a config file is an error, not a silently ignored setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from dcrl.envs import TaskSpec, task_spec
+from dcrl.errors import ConfigError
+
+
+class Strategy(enum.StrEnum):
+    """How exploration goals are chosen and how replay batches are augmented."""
+
+    DCRL = "dcrl"  # the paper's density-based curriculum (Section IV)
+    HER = "her"  # no curriculum at all: DDPG + HER on the task's own goals
+
+
+class Ranking(enum.StrEnum):
+    """How B_ag u B_aug is ranked for exploration goals (Section IV.B)."""
+
+    ENTROPY = "entropy"  # Ours_E: normalized element-wise entropy, Eq. 6
+    DENSITY = "density"  # Ours_D: desired-goal density, Eq. 5
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    hidden_size: int = 256
+    hidden_layers: int = 3
+    gamma: float = 0.98
+    polyak: float = 0.95
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    action_l2: float = 1.0
+    batch_size: int = 256
+    """Transitions per update from the replay buffer (HER-relabeled); augmented transitions come on top."""
+    clip_observation: float = 200.0
+    normalizer_clip: float = 5.0
+    normalizer_eps: float = 0.01
+    """Lower bound of the normalizers' standard deviation."""
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    capacity: int = 1_000_000
+    """Transitions; whole old episodes are overwritten when it is full."""
+    her_k: int = 4
+    """HER future strategy ratio: a transition is relabeled with probability 1 - 1 / (1 + k) (0.8 for k = 4)."""
+
+    @property
+    def relabel_probability(self) -> float:
+        return 1.0 - 1.0 / (1.0 + self.her_k)
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    strategy: Strategy = Strategy.DCRL
+    ranking: Ranking = Ranking.ENTROPY
+    alpha: float | None = None
+    """Explore ratio of epsilon = alpha * exp(-2 p_s); None takes the task's default (0.2 FetchSlide, else 0.5)."""
+    achieved_buffer_size: int = 1000
+    desired_buffer_size: int = 1000
+    selected_goals: int = 256
+    """|B_ag|: achieved goals drawn by Eq. 4."""
+    augmented_goals: int = 128
+    """|B_aug|: goals drawn within radius Delta of members of B_ag."""
+    exploration_goals: int = 100
+    """Top-ranked goals of B_ag u B_aug kept as exploration goals."""
+    augmentation_radius: float = 0.03
+    """Delta (metres); must not exceed the task's success threshold delta."""
+    bandwidth: float = 0.1
+    """Gaussian KDE bandwidth on standardized goals."""
+    refit_every_episodes: int = 20
+    augmented_transitions: int = 128
+    """Transitions per update relabeled with goals from B_ag u B_aug (transition augmentation)."""
+    goal_exploration: bool = True
+    """Ablation switch GE: replace the task's goal by an exploration goal with probability epsilon."""
+    goal_augmentation: bool = True
+    """Ablation switch GA: add B_aug to B_ag."""
+    transition_augmentation: bool = True
+    """Ablation switch TA: add augmented transitions to each update batch."""
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    n_actors: int = 2
+    noise_scale: float = 0.2
+    """Gaussian action noise (fraction of the action range) while training."""
+    random_action_probability: float = 0.3
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    total_env_steps: int = 200_000
+    samples_per_insert: float = 102.4
+    """Replay samples drawn per transition inserted: the paper's 40 updates x 256 per 2 x 50 env steps per worker."""
+    min_replay_transitions: int = 100
+    """The learner waits for this many transitions before its first update."""
+    samples_per_insert_tolerance: float = 0.1
+    """How far (as a fraction of the ratio) the distributed rate limiter lets samples/insert drift before it waits."""
+    eval_every_env_steps: int = 5000
+    """An "epoch": test success of the deterministic policy on the task's own goals after this many env steps."""
+    eval_episodes: int = 10
+    broadcast_every_updates: int = 40
+    """The learner publishes new weights every this many updates."""
+    checkpoint_every_env_steps: int = 50_000
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    env_id: str = "FetchPush-v4"
+    seed: int = 0
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    run_dir: Path | None = None
+    """Where the run folder goes; None means runs/<env>-<strategy>-s<seed>-<time>."""
+    torch_threads: int = 1
+
+    @property
+    def task(self) -> TaskSpec:
+        return task_spec(self.env_id)
+
+    @property
+    def alpha(self) -> float:
+        """The explore ratio in force: the configured one, else the task's default."""
+        return self.curriculum.alpha if self.curriculum.alpha is not None else self.task.default_alpha
+
+    def resolved(self) -> RunConfig:
+        """A validated copy with every task-dependent default filled in."""
+        self.validate()
+        return dataclasses.replace(self, curriculum=dataclasses.replace(self.curriculum, alpha=self.alpha))
+
+    def validate(self) -> None:
+        spec = self.task  # raises ConfigError naming the known ids
+        ddpg, replay, cur, actor, sched = self.ddpg, self.replay, self.curriculum, self.actor, self.schedule
+        _positive_int("ddpg.batch_size", ddpg.batch_size)
+        _positive_int("ddpg.hidden_size", ddpg.hidden_size)
+        _positive_int("ddpg.hidden_layers", ddpg.hidden_layers)
+        _open_interval("ddpg.gamma", ddpg.gamma, 0.0, 1.0)
+        _closed_interval("ddpg.polyak", ddpg.polyak, 0.0, 1.0)
+        _positive("ddpg.actor_lr", ddpg.actor_lr)
+        _positive("ddpg.critic_lr", ddpg.critic_lr)
+        _non_negative("ddpg.action_l2", ddpg.action_l2)
+        _positive("ddpg.clip_observation", ddpg.clip_observation)
+        _positive("ddpg.normalizer_clip", ddpg.normalizer_clip)
+        _positive("ddpg.normalizer_eps", ddpg.normalizer_eps)
+        _positive_int("replay.capacity", replay.capacity)
+        if replay.capacity < spec.max_episode_steps:
+            raise ConfigError(
+                f"replay.capacity = {replay.capacity} holds less than one episode; "
+                f"allowed: at least {spec.max_episode_steps} transitions for {spec.env_id}"
+            )
+        if replay.her_k < 0:
+            raise ConfigError(f"replay.her_k = {replay.her_k}; allowed: an integer >= 0 (0 turns HER off)")
+        if cur.alpha is not None:
+            _open_interval("curriculum.alpha", cur.alpha, 0.0, 1.0)
+        _positive_int("curriculum.achieved_buffer_size", cur.achieved_buffer_size)
+        _positive_int("curriculum.desired_buffer_size", cur.desired_buffer_size)
+        _positive_int("curriculum.selected_goals", cur.selected_goals)
+        _positive_int("curriculum.augmented_goals", cur.augmented_goals)
+        _positive_int("curriculum.exploration_goals", cur.exploration_goals)
+        _positive_int("curriculum.refit_every_episodes", cur.refit_every_episodes)
+        _positive_int("curriculum.augmented_transitions", cur.augmented_transitions)
+        _positive("curriculum.bandwidth", cur.bandwidth)
+        if not (math.isfinite(cur.augmentation_radius) and 0.0 <= cur.augmentation_radius <= spec.distance_threshold):
+            raise ConfigError(
+                f"curriculum.augmentation_radius = {cur.augmentation_radius}; allowed: 0 <= Delta <= delta = "
+                f"{spec.distance_threshold} m, the success threshold of {spec.env_id} (Section IV.E)"
+            )
+        _positive_int("actor.n_actors", actor.n_actors)
+        _closed_interval("actor.noise_scale", actor.noise_scale, 0.0, 1.0)
+        _closed_interval("actor.random_action_probability", actor.random_action_probability, 0.0, 1.0)
+        _positive_int("schedule.total_env_steps", sched.total_env_steps)
+        _positive("schedule.samples_per_insert", sched.samples_per_insert)
+        _positive_int("schedule.min_replay_transitions", sched.min_replay_transitions)
+        _positive("schedule.samples_per_insert_tolerance", sched.samples_per_insert_tolerance)
+        _positive_int("schedule.eval_every_env_steps", sched.eval_every_env_steps)
+        _positive_int("schedule.eval_episodes", sched.eval_episodes)
+        _positive_int("schedule.broadcast_every_updates", sched.broadcast_every_updates)
+        _positive_int("schedule.checkpoint_every_env_steps", sched.checkpoint_every_env_steps)
+        _positive_int("torch_threads", self.torch_threads)
+        if self.seed < 0:
+            raise ConfigError(f"seed = {self.seed}; allowed: an integer >= 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        return _from_plain(cls, data, "")
+
+
+def _positive_int(name: str, value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ConfigError(f"{name} = {value!r}; allowed: an integer > 0")
+
+
+def _positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} = {value!r}; allowed: a finite number > 0")
+
+
+def _non_negative(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{name} = {value!r}; allowed: a finite number >= 0")
+
+
+def _open_interval(name: str, value: float, low: float, high: float) -> None:
+    if not (math.isfinite(value) and low < value < high):
+        raise ConfigError(f"{name} = {value!r}; allowed: strictly between {low} and {high}")
+
+
+def _closed_interval(name: str, value: float, low: float, high: float) -> None:
+    if not (math.isfinite(value) and low <= value <= high):
+        raise ConfigError(f"{name} = {value!r}; allowed: {low} to {high} inclusive")
+
+
+def _to_plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+T = TypeVar("T")
+
+
+def _from_plain(cls: type[T], data: Any, where: str) -> T:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'} must be a table of settings, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        place = where.rstrip(".") or "the top level"
+        raise ConfigError(f"unknown setting {where}{unknown[0]!r}; allowed in {place}: {', '.join(sorted(fields))}")
+    hints = typing.get_type_hints(cls)
+    values = {name: _coerce(hints[name], raw, f"{where}{name}") for name, raw in data.items()}
+    return cls(**values)
+
+
+def _coerce(hint: Any, raw: Any, name: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        return None if raw is None else _coerce(options[0], raw, name)
+    if dataclasses.is_dataclass(hint):
+        return _from_plain(hint, raw, name + ".")
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(raw)
+        except ValueError:
+            raise ConfigError(f"{name} = {raw!r}; allowed: {', '.join(m.value for m in hint)}") from None
+    if hint is Path:
+        return Path(raw)
+    if hint is float and isinstance(raw, int) and not isinstance(raw, bool):
+        return float(raw)
+    if hint in (int, float, bool, str) and not (isinstance(raw, hint) and not (hint is int and isinstance(raw, bool))):
+        raise ConfigError(f"{name} = {raw!r}; allowed: a value of type {hint.__name__}")
+    return raw

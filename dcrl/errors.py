@@ -1,0 +1,5 @@
+"""Errors a user can act on."""
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range; the message names the value and what is allowed."""
