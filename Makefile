@@ -1,0 +1,11 @@
+.PHONY: install demo test test-slow lint bench
+install:
+	bash scripts/install.sh
+demo:
+	bash scripts/demo.sh
+test:
+	bash scripts/test.sh
+test-slow:
+	bash scripts/test.sh -m slow
+lint:
+	.venv/bin/ruff check . && .venv/bin/ruff format --check .

@@ -1,0 +1,179 @@
+"""The `dcrl` command line: `dcrl train`, the services, `dcrl envs`.
+
+Settings come from, in rising precedence: the defaults of `RunConfig`, a `--config` file (TOML or JSON, the layout of
+`config.json` in a run folder), then the flags. Every bad value is refused before anything starts.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from dcrl.config import Ranking, RunConfig, Strategy
+from dcrl.errors import ConfigError
+from dcrl.runs import EpochMetrics
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="dcrl: density-based curriculum for multi-goal RL with sparse rewards (DDPG + HER, Fetch tasks).",
+)
+
+ConfigFile = Annotated[
+    Path | None, typer.Option("--config", help="TOML or JSON file of settings (layout of a run's config.json).")
+]
+EnvOption = Annotated[str | None, typer.Option("--env", help="Task id; `dcrl envs` lists them.")]
+SeedOption = Annotated[int | None, typer.Option("--seed", help="Seed of every random stream of the run.")]
+
+
+def load_config_file(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as error:
+        raise ConfigError(f"config file {path} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {error}")
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a table of settings")
+    return data
+
+
+def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def build_config(config_file: Path | None, overrides: dict[str, Any]) -> RunConfig:
+    """Defaults, then the file, then the flags (only those given); validated."""
+    data = RunConfig().to_dict()
+    if config_file is not None:
+        data = _merge(data, load_config_file(config_file))
+    flags = {section: values for section, values in overrides.items() if values is not None}
+    for section, values in list(flags.items()):
+        if isinstance(values, dict):
+            flags[section] = {key: value for key, value in values.items() if value is not None}
+    config = RunConfig.from_dict(_merge(data, flags))
+    return config.resolved()
+
+
+def fail(message: str) -> typer.Exit:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    return typer.Exit(code=2)
+
+
+def format_progress(metrics: EpochMetrics) -> str:
+    return (
+        f"steps {metrics.env_steps:>9,d}  episodes/s {metrics.episodes_per_second:6.1f}  "
+        f"updates/s {metrics.updates_per_second:6.1f}  test success {metrics.test_success:5.2f}  "
+        f"epsilon {metrics.epsilon:5.3f}  policy lag {metrics.policy_lag:4.1f}  "
+        f"critic {metrics.critic_loss:7.4f}  [{metrics.wall_seconds:7.1f} s]"
+    )
+
+
+@app.command()
+def train(
+    config_file: ConfigFile = None,
+    env: EnvOption = None,
+    seed: SeedOption = None,
+    steps: Annotated[int | None, typer.Option("--steps", help="Env-step budget of the run.")] = None,
+    strategy: Annotated[Strategy | None, typer.Option(help="dcrl: the paper's curriculum; her: none.")] = None,
+    ranking: Annotated[Ranking | None, typer.Option(help="entropy (Ours_E, Eq. 6) or density (Ours_D, Eq. 5).")] = None,
+    alpha: Annotated[float | None, typer.Option(help="Explore ratio in (0, 1); default 0.2 Slide, 0.5 others.")] = None,
+    n_actors: Annotated[int | None, typer.Option("--n-actors", help="Rollout actors (processes unless --serial).")] = None,
+    goal_exploration: Annotated[bool | None, typer.Option(help="Ablation GE: exploration goals.")] = None,
+    goal_augmentation: Annotated[bool | None, typer.Option(help="Ablation GA: B_aug.")] = None,
+    transition_augmentation: Annotated[bool | None, typer.Option(help="Ablation TA: augmented transitions.")] = None,
+    eval_every: Annotated[int | None, typer.Option("--eval-every", help="Env steps per epoch.")] = None,
+    eval_episodes: Annotated[int | None, typer.Option("--eval-episodes", help="Test episodes per epoch.")] = None,
+    samples_per_insert: Annotated[float | None, typer.Option(help="Replay samples per inserted transition.")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Replay transitions per update.")] = None,
+    run_dir: Annotated[Path | None, typer.Option(help="Run folder; default runs/<env>-<strategy>-s<seed>-<time>.")] = None,
+    serial: Annotated[bool, typer.Option("--serial", help="All components in one process, no Zenoh.")] = False,
+) -> None:
+    """Train on this machine: curriculum, learner and actors, with live progress and a run folder."""
+    try:
+        config = build_config(
+            config_file,
+            {
+                "env_id": env,
+                "seed": seed,
+                "run_dir": str(run_dir) if run_dir is not None else None,
+                "curriculum": {
+                    "strategy": strategy.value if strategy is not None else None,
+                    "ranking": ranking.value if ranking is not None else None,
+                    "alpha": alpha,
+                    "goal_exploration": goal_exploration,
+                    "goal_augmentation": goal_augmentation,
+                    "transition_augmentation": transition_augmentation,
+                },
+                "actor": {"n_actors": n_actors},
+                "ddpg": {"batch_size": batch_size},
+                "schedule": {
+                    "total_env_steps": steps,
+                    "eval_every_env_steps": eval_every,
+                    "eval_episodes": eval_episodes,
+                    "samples_per_insert": samples_per_insert,
+                },
+            },
+        )
+    except ConfigError as error:
+        raise fail(str(error)) from None
+    if serial:
+        run_serial(config)
+    else:
+        from dcrl.launch import run_local
+
+        run_local(config)
+
+
+def run_serial(config: RunConfig) -> None:
+    from dcrl.runs import RunFolder, default_run_dir
+    from dcrl.serial import SerialTrainer
+
+    path = config.run_dir or default_run_dir(config)
+    run = RunFolder(path, config)
+    typer.echo(f"serial run of {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}: {path}")
+    trainer = SerialTrainer(config, run)
+    try:
+        history = trainer.run(on_epoch=lambda metrics: typer.echo(format_progress(metrics)))
+    except KeyboardInterrupt:
+        typer.echo("interrupted: the run folder holds every finished epoch", err=True)
+        history = trainer.history
+    finally:
+        trainer.close()
+        run.close()
+    if history:
+        typer.echo(f"final test success {history[-1].test_success:.2f} after {history[-1].env_steps:,d} env steps")
+
+
+@app.command()
+def envs() -> None:
+    """List every task dcrl can train on, its goal space and where it comes from."""
+    from dcrl.envs import TASKS, task_spec
+
+    task_spec("FetchPush-v4")  # registers the paper's tasks too
+    typer.echo(f"{'id':<28} {'obs':>4} {'goal':>4} {'act':>4} {'delta':>6} {'steps':>5}  source: description")
+    for spec in sorted(TASKS.values(), key=lambda s: s.env_id):
+        typer.echo(
+            f"{spec.env_id:<28} {spec.observation_dim:>4} {spec.goal_dim:>4} {spec.action_dim:>4} "
+            f"{spec.distance_threshold:>6.3f} {spec.max_episode_steps:>5}  {spec.source}: {spec.description}"
+        )
+
+
+def main() -> None:
+    try:
+        app()
+    except ConfigError as error:
+        typer.secho(f"error: {error}", fg=typer.colors.RED, err=True)
+        sys.exit(2)

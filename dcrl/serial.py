@@ -1,0 +1,181 @@
+"""`dcrl train --serial`: every component of a run in one process, without Zenoh.
+
+For debugging, reproducible runs and tests. The distributed services wire the same classes: actors run
+`run_episode`, the learner service drives `Learner` through the same samples-per-insert limiter, the curriculum
+service feeds the same `GoalStrategy`. One round here is what the distributed system does concurrently: each actor
+plays one episode, the episodes reach learner and curriculum, the learner catches up to the samples-per-insert ratio,
+and the actors get the new weights and the new curriculum.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from dcrl import seeding
+from dcrl.config import RunConfig
+from dcrl.data import CurriculumState, Episode
+from dcrl.envs import make_env, make_reward_function
+from dcrl.runs import EpochMetrics, RunFolder
+from dcrl.services.actor.policy import Policy
+from dcrl.services.actor.rollout import ExplorationNoise, evaluate, run_episode
+from dcrl.services.curriculum import make_goal_strategy
+from dcrl.services.learner import Learner, SamplesPerInsertLimiter, UpdateMetrics
+
+
+@dataclass
+class EpochTally:
+    """Running sums over one epoch, turned into an `EpochMetrics` row at evaluation."""
+
+    episodes: int = 0
+    successes: int = 0
+    explorations: int = 0
+    policy_lag: float = 0.0
+    updates: int = 0
+    critic_loss: float = 0.0
+    actor_loss: float = 0.0
+    mean_q: float = 0.0
+
+    def add_episode(self, episode: Episode, lag: int) -> None:
+        self.episodes += 1
+        self.successes += int(episode.success)
+        self.explorations += int(episode.exploration)
+        self.policy_lag += lag
+
+    def add_update(self, metrics: UpdateMetrics) -> None:
+        self.updates += 1
+        self.critic_loss += metrics.critic_loss
+        self.actor_loss += metrics.actor_loss
+        self.mean_q += metrics.mean_q
+
+
+def _mean(total: float, count: int) -> float:
+    return total / count if count else 0.0
+
+
+class SerialTrainer:
+    def __init__(self, config: RunConfig, run: RunFolder | None = None) -> None:
+        self.config = config.resolved()
+        self.run = run
+        torch.set_num_threads(self.config.torch_threads)
+        task = self.config.task
+        self.task = task
+        self.learner = Learner(self.config, make_reward_function(task.env_id))
+        self.strategy = make_goal_strategy(self.config)
+        self.limiter = SamplesPerInsertLimiter(
+            samples_per_insert=self.config.schedule.samples_per_insert,
+            min_size_to_sample=self.config.schedule.min_replay_transitions,
+            error_buffer=float(self.config.ddpg.batch_size),
+        )
+        actors = self.config.actor.n_actors
+        self.envs = [make_env(task.env_id) for _ in range(actors)]
+        self.actor_rngs = [seeding.actor_rng(self.config.seed, i) for i in range(actors)]
+        self.reset_seeds: list[int | None] = [seeding.actor_env_seed(self.config.seed, i) for i in range(actors)]
+        self.noise = ExplorationNoise.from_config(self.config.actor)
+        self.eval_env = make_env(task.env_id)
+        self.eval_env.reset(seed=seeding.evaluation_env_seed(self.config.seed))
+        self.eval_rng = seeding.evaluation_rng(self.config.seed)
+        self.snapshot = self.learner.snapshot()
+        self.policy = Policy.from_snapshot(self.snapshot, task, self.config.ddpg)
+        self.curriculum: CurriculumState = self.strategy.state()
+        self.env_steps = 0
+        self.episodes = 0
+        self.test_success = 0.0
+        self.history: list[EpochMetrics] = []
+
+    def collect_round(self) -> list[Episode]:
+        """Each actor plays one training episode with the current policy and curriculum."""
+        episodes = []
+        for actor_id, env in enumerate(self.envs):
+            episode = run_episode(
+                env,
+                self.policy,
+                self.actor_rngs[actor_id],
+                self.noise,
+                self.curriculum,
+                actor_id=actor_id,
+                reset_seed=self.reset_seeds[actor_id],
+            )
+            self.reset_seeds[actor_id] = None  # seed the first reset only; the env's stream continues
+            episodes.append(episode)
+        return episodes
+
+    def insert(self, episodes: list[Episode], tally: EpochTally) -> None:
+        for episode in episodes:
+            self.learner.add_episode(episode)
+            self.strategy.observe_episode(episode)
+            self.limiter.insert(episode.length)
+            tally.add_episode(episode, self.snapshot.version - episode.policy_version)
+            self.env_steps += episode.length
+            self.episodes += 1
+        self.curriculum = self.strategy.state()
+        self.learner.set_augmentation_goals(self.curriculum.augmentation_goals)
+
+    def train(self, tally: EpochTally) -> None:
+        """Update until the samples-per-insert ratio is met, then hand the actors the new policy."""
+        batch = self.config.ddpg.batch_size
+        owed = self.limiter.updates_owed(batch)
+        for _ in range(owed):
+            tally.add_update(self.learner.update())
+            self.limiter.sample(batch)
+        if owed:
+            self.snapshot = self.learner.snapshot()
+            self.policy = Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg)
+
+    def evaluate(self) -> float:
+        self.test_success = evaluate(self.eval_env, self.policy, self.config.schedule.eval_episodes, self.eval_rng)
+        self.strategy.observe_test_success(self.test_success)
+        self.curriculum = self.strategy.state()
+        return self.test_success
+
+    def run(self, on_epoch: Callable[[EpochMetrics], None] | None = None) -> list[EpochMetrics]:
+        schedule = self.config.schedule
+        start = last_epoch_time = time.perf_counter()
+        next_eval = schedule.eval_every_env_steps
+        next_checkpoint = schedule.checkpoint_every_env_steps
+        tally = EpochTally()
+        while self.env_steps < schedule.total_env_steps:
+            self.insert(self.collect_round(), tally)
+            self.train(tally)
+            if self.run is not None and self.env_steps >= next_checkpoint:
+                self.learner.save(self.run.checkpoint_path(self.env_steps))
+                next_checkpoint += schedule.checkpoint_every_env_steps
+            if self.env_steps >= next_eval or self.env_steps >= schedule.total_env_steps:
+                next_eval += schedule.eval_every_env_steps
+                self.evaluate()
+                now = time.perf_counter()
+                metrics = self._epoch_metrics(tally, now - start, now - last_epoch_time)
+                last_epoch_time, tally = now, EpochTally()
+                self.history.append(metrics)
+                if self.run is not None:
+                    self.run.log_epoch(metrics)
+                if on_epoch is not None:
+                    on_epoch(metrics)
+        if self.run is not None:
+            self.learner.save(self.run.checkpoints / "latest.pt")
+        return self.history
+
+    def _epoch_metrics(self, tally: EpochTally, wall: float, epoch_wall: float) -> EpochMetrics:
+        return EpochMetrics(
+            env_steps=self.env_steps,
+            episodes=self.episodes,
+            updates=self.learner.updates,
+            wall_seconds=round(wall, 3),
+            test_success=self.test_success,
+            train_success=_mean(tally.successes, tally.episodes),
+            epsilon=self.curriculum.epsilon,
+            exploration_fraction=_mean(tally.explorations, tally.episodes),
+            policy_lag=_mean(tally.policy_lag, tally.episodes),
+            critic_loss=_mean(tally.critic_loss, tally.updates),
+            actor_loss=_mean(tally.actor_loss, tally.updates),
+            mean_q=_mean(tally.mean_q, tally.updates),
+            episodes_per_second=tally.episodes / max(epoch_wall, 1e-9),
+            updates_per_second=tally.updates / max(epoch_wall, 1e-9),
+        )
+
+    def close(self) -> None:
+        for env in [*self.envs, self.eval_env]:
+            env.close()

@@ -1,0 +1,94 @@
+"""Bad configuration is refused at start with a message that names the value and what is allowed."""
+
+import dataclasses
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from dcrl.cli import app, build_config
+from dcrl.config import CurriculumConfig, DDPGConfig, Ranking, RunConfig, Strategy
+from dcrl.errors import ConfigError
+
+
+def with_curriculum(**changes) -> RunConfig:
+    return RunConfig(curriculum=dataclasses.replace(CurriculumConfig(), **changes))
+
+
+def test_defaults_hold_the_paper_setup():
+    config = RunConfig().resolved()
+    assert config.curriculum.alpha == 0.5
+    assert (config.curriculum.selected_goals, config.curriculum.augmented_goals) == (256, 128)
+    assert config.curriculum.augmentation_radius == 0.03
+    assert config.replay.capacity == 1_000_000 and config.replay.relabel_probability == pytest.approx(0.8)
+    assert config.schedule.samples_per_insert == pytest.approx(40 * 256 / 100)
+
+
+def test_alpha_defaults_to_the_task():
+    assert RunConfig(env_id="FetchSlide-v4").resolved().curriculum.alpha == 0.2
+    assert RunConfig(env_id="FetchSlide-v4", curriculum=CurriculumConfig(alpha=0.4)).alpha == 0.4
+
+
+def test_unknown_env_id_names_the_known_ones():
+    with pytest.raises(ConfigError, match=r"unknown env id 'FetchPsh-v4'.*FetchPush-v4"):
+        RunConfig(env_id="FetchPsh-v4").validate()
+
+
+def test_unknown_strategy_names_the_allowed_ones():
+    with pytest.raises(ConfigError, match=r"curriculum.strategy = 'omga'; allowed: dcrl, her"):
+        RunConfig.from_dict({"curriculum": {"strategy": "omga"}})
+
+
+@pytest.mark.parametrize("alpha", [0.0, 1.0, -0.1, 1.5, float("nan")])
+def test_alpha_outside_the_open_unit_interval_is_refused(alpha):
+    with pytest.raises(ConfigError, match=r"curriculum.alpha = .*strictly between 0.0 and 1.0"):
+        with_curriculum(alpha=alpha).validate()
+
+
+@pytest.mark.parametrize("radius", [-0.01, 0.051, 1.0])
+def test_augmentation_radius_must_lie_in_zero_to_delta(radius):
+    with pytest.raises(ConfigError, match=r"augmentation_radius = .*0 <= Delta <= delta = 0.05"):
+        with_curriculum(augmentation_radius=radius).validate()
+
+
+def test_radius_equal_to_delta_is_allowed():
+    with_curriculum(augmentation_radius=0.05).validate()
+
+
+def test_zero_batch_size_is_refused():
+    with pytest.raises(ConfigError, match=r"ddpg.batch_size = 0; allowed: an integer > 0"):
+        RunConfig(ddpg=DDPGConfig(batch_size=0)).validate()
+
+
+def test_unknown_setting_is_refused_with_the_allowed_ones():
+    with pytest.raises(ConfigError, match=r"unknown setting curriculum.'alfa'.*alpha"):
+        RunConfig.from_dict({"curriculum": {"alfa": 0.3}})
+
+
+def test_wrong_type_is_refused():
+    with pytest.raises(ConfigError, match=r"seed = 'one'; allowed: a value of type int"):
+        RunConfig.from_dict({"seed": "one"})
+
+
+def test_round_trip_through_a_plain_dict():
+    config = RunConfig(seed=3, curriculum=CurriculumConfig(strategy=Strategy.HER, ranking=Ranking.DENSITY))
+    assert RunConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+
+
+def test_file_then_flags_precedence(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text('env_id = "FetchReach-v4"\nseed = 4\n[curriculum]\nalpha = 0.3\n')
+    config = build_config(path, {"seed": 9, "curriculum": {"alpha": None}})
+    assert (config.env_id, config.seed, config.curriculum.alpha) == ("FetchReach-v4", 9, 0.3)
+
+
+def test_cli_refuses_a_bad_value_before_starting():
+    result = CliRunner().invoke(app, ["train", "--serial", "--alpha", "1.5"])
+    assert result.exit_code == 2
+    assert "curriculum.alpha = 1.5" in result.output
+
+
+def test_cli_refuses_an_unknown_strategy_choice():
+    result = CliRunner().invoke(app, ["train", "--serial", "--strategy", "omega"])
+    assert result.exit_code == 2
+    assert "omega" in result.output and "dcrl" in result.output

@@ -1,0 +1,95 @@
+"""The actor core: one episode, goal replacement with probability epsilon, noise, evaluation."""
+
+import numpy as np
+import pytest
+
+from dcrl.data import CurriculumState
+from dcrl.envs import make_env, task_spec
+from dcrl.services.actor.rollout import ExplorationNoise, choose_goal, evaluate, run_episode
+
+
+class ConstantPolicy:
+    """Always the same action: lets a test know exactly what the policy asked for."""
+
+    def __init__(self, action, version=7):
+        self.action = np.asarray(action, dtype=np.float32)
+        self.version = version
+
+    def act(self, observation, goal):
+        return self.action
+
+
+def curriculum(epsilon, goals):
+    goals = np.asarray(goals, dtype=np.float32)
+    return CurriculumState(
+        version=1, epsilon=epsilon, test_success=0.0, exploration_goals=goals, augmentation_goals=goals
+    )
+
+
+@pytest.fixture(scope="module")
+def env():
+    environment = make_env("FetchPush-v4")
+    yield environment
+    environment.close()
+
+
+def test_episode_records_what_the_learner_and_curriculum_need(env):
+    spec = task_spec("FetchPush-v4")
+    episode = run_episode(env, ConstantPolicy([0, 0, 0, 0]), np.random.default_rng(0), None, reset_seed=3)
+    episode.check(spec)
+    assert episode.length == 50
+    assert episode.policy_version == 7
+    assert not episode.exploration
+    np.testing.assert_array_equal(episode.goal, episode.desired_goal)
+    # With a still gripper the block does not move: achieved goal constant, and the env says not a success.
+    np.testing.assert_allclose(episode.achieved_goal, episode.achieved_goal[0][None].repeat(51, 0), atol=1e-3)
+
+
+def test_exploration_goal_replaces_the_task_goal_but_the_task_goal_is_kept(env):
+    goal = [[1.3, 0.7, 0.42]]
+    episode = run_episode(
+        env, ConstantPolicy([0, 0, 0, 0]), np.random.default_rng(0), ExplorationNoise(0.0, 0.0), curriculum(1.0, goal)
+    )
+    assert episode.exploration
+    np.testing.assert_allclose(episode.goal, goal[0])
+    assert not np.allclose(episode.desired_goal, goal[0])
+    # The env judged success against the pursued goal.
+    np.testing.assert_allclose(env.unwrapped.goal, goal[0], atol=1e-6)
+
+
+def test_goal_is_replaced_with_probability_epsilon():
+    rng = np.random.default_rng(1)
+    state = curriculum(0.3, [[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])
+    task_goal = np.zeros(3, np.float32)
+    replaced = [choose_goal(task_goal, state, rng)[1] for _ in range(4000)]
+    assert np.mean(replaced) == pytest.approx(0.3, abs=0.03)
+    assert choose_goal(task_goal, curriculum(0.0, [[1, 1, 1]]), rng) == (task_goal, False)
+    assert choose_goal(task_goal, curriculum(1.0, np.zeros((0, 3))), rng)[1] is False
+
+
+def test_noise_keeps_actions_in_range_and_random_actions_happen():
+    noise = ExplorationNoise(noise_scale=0.2, random_action_probability=0.3)
+    rng = np.random.default_rng(2)
+    actions = np.array([noise.apply(np.full(4, 0.9, np.float32), rng) for _ in range(3000)])
+    assert actions.min() >= -1.0 and actions.max() <= 1.0
+    far = np.abs(actions - 0.9).max(axis=1) > 0.2 * 5  # beyond 5 sigma of the Gaussian: a random action
+    assert 0.2 < far.mean() < 0.3  # 0.3 of them, less those random actions that fell near 0.9
+    assert np.std(actions[~far][:, 0]) == pytest.approx(0.2 * 0.8, rel=0.3)  # clipped at 1 on one side
+
+
+class ReachController:
+    """Moves the gripper (observation[:3]) straight at the goal: solves FetchReach."""
+
+    version = 0
+
+    def act(self, observation, goal):
+        return np.clip(np.append((goal - observation[:3]) * 10.0, 0.0), -1, 1).astype(np.float32)
+
+
+def test_evaluation_measures_success_on_the_task_goals():
+    reach = make_env("FetchReach-v4")
+    reach.reset(seed=0)
+    rng = np.random.default_rng(0)
+    assert evaluate(reach, ReachController(), 10, rng) == 1.0
+    assert evaluate(reach, ConstantPolicy([0, 0, 0, 0]), 10, rng) <= 0.2
+    reach.close()
