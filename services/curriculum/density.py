@@ -1,0 +1,69 @@
+"""The KDE density models M_ag and M_dg of Section IV: a Gaussian KDE on z-scored goals."""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.neighbors import KernelDensity
+
+
+class GoalDensityModel:
+    """Gaussian kernel density of goals, in the space of goals z-scored with the mean and std of the fitted goals.
+
+    Z-scoring makes one bandwidth fit every task whatever the extent of its goal space. A dimension whose spread is
+    below `min_std` is scaled by `min_std` instead of its own std: a constant dimension (z of every desired goal on
+    a table-top task) would otherwise divide by zero, and a nearly constant one would magnify differences that mean
+    nothing for the task. `density` values live in the standardized space (no Jacobian back to goal units), so
+    they compare goals with each other under one fit, not across fits.
+    """
+
+    def __init__(self, bandwidth: float, min_std: float = 1e-6) -> None:
+        if not bandwidth > 0:
+            raise ValueError(f"bandwidth must be > 0, got {bandwidth}")
+        if not min_std > 0:
+            raise ValueError(f"min_std must be > 0, got {min_std}")
+        self.bandwidth = bandwidth
+        self.min_std = min_std
+        self._kde: KernelDensity | None = None
+        self._mean = np.zeros(0)
+        self._std = np.ones(0)
+        self._peak_density = 0.0
+
+    @property
+    def fitted(self) -> bool:
+        return self._kde is not None
+
+    @property
+    def peak_density(self) -> float:
+        """The highest density among the fitted goals: the density at the centre of the distribution."""
+        self._fitted_kde()
+        return self._peak_density
+
+    def fit(self, goals: np.ndarray) -> None:
+        """Fit to goals of shape (n, goal_dim), n >= 1; a later fit replaces the earlier one."""
+        goals = np.asarray(goals, dtype=np.float64)
+        if goals.ndim != 2 or len(goals) == 0:
+            raise ValueError(f"fit needs goals of shape (n >= 1, goal_dim), got {goals.shape}")
+        if not np.isfinite(goals).all():
+            raise ValueError("fit goals hold NaN or inf")
+        self._mean = goals.mean(axis=0)
+        self._std = np.maximum(goals.std(axis=0), self.min_std)
+        self._kde = KernelDensity(kernel="gaussian", bandwidth=self.bandwidth).fit(self._standardize(goals))
+        self._peak_density = float(self.density(goals).max())
+
+    def density(self, goals: np.ndarray) -> np.ndarray:
+        """The KDE density of each goal (shape (n, goal_dim)) in the standardized space: shape (n,), float64."""
+        kde = self._fitted_kde()
+        goals = np.asarray(goals, dtype=np.float64)
+        if goals.ndim != 2 or goals.shape[1] != len(self._mean):
+            raise ValueError(f"goals must have shape (n, {len(self._mean)}), got {goals.shape}")
+        if len(goals) == 0:
+            return np.zeros(0)
+        return np.exp(kde.score_samples(self._standardize(goals)))
+
+    def _standardize(self, goals: np.ndarray) -> np.ndarray:
+        return (goals - self._mean) / self._std
+
+    def _fitted_kde(self) -> KernelDensity:
+        if self._kde is None:
+            raise RuntimeError("GoalDensityModel used before fit: call fit(goals) first")
+        return self._kde
