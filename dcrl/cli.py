@@ -38,7 +38,8 @@ def load_config_file(path: Path) -> dict[str, Any]:
     try:
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as error:
-        raise ConfigError(f"config file {path} is not valid {'JSON' if path.suffix == '.json' else 'TOML'}: {error}")
+        kind = "JSON" if path.suffix == ".json" else "TOML"
+        raise ConfigError(f"config file {path} is not valid {kind}: {error}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a table of settings")
     return data
@@ -91,7 +92,7 @@ def train(
     ranking: Annotated[Ranking | None, typer.Option(help="entropy (Ours_E, Eq. 6) or density (Ours_D, Eq. 5).")] = None,
     alpha: Annotated[float | None, typer.Option(help="Explore ratio in (0, 1); default 0.2 Slide, 0.5 others.")] = None,
     n_actors: Annotated[
-        int | None, typer.Option("--n-actors", help="Rollout actors (processes unless --serial).")
+        int | None, typer.Option("--n-actors", help="Rollout actors.")
     ] = None,
     goal_exploration: Annotated[bool | None, typer.Option(help="Ablation GE: exploration goals.")] = None,
     goal_augmentation: Annotated[bool | None, typer.Option(help="Ablation GA: B_aug.")] = None,
@@ -101,7 +102,7 @@ def train(
     samples_per_insert: Annotated[float | None, typer.Option(help="Replay samples per inserted transition.")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Replay transitions per update.")] = None,
     run_dir: Annotated[
-        Path | None, typer.Option(help="Run folder; default runs/<env>-<strategy>-s<seed>-<time>.")
+        Path | None, typer.Option(help="Run folder; default under runs/.")
     ] = None,
     serial: Annotated[bool, typer.Option("--serial", help="All components in one process, no Zenoh.")] = False,
 ) -> None:
