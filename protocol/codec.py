@@ -1,0 +1,513 @@
+"""msgpack encoders and validating decoders for every message of the wire contract (see protocol/README.md).
+
+Every message is one msgpack map: `schema_version`, `kind`, then the kind's fields, nothing else. Arrays are maps
+{dtype: "<f4", shape: [..], data: <bin>}. Decoders trust nothing: they check the size before parsing, then the
+version, the kind, the exact field set, every type, dtype, shape (against the task's `TaskSpec` or the receiving
+network's weight template), finiteness and range, and raise a `ProtocolError` subclass on the first violation.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from dcrl.data import CurriculumState, Episode, NormalizerStats, PolicySnapshot, TestResult
+from dcrl.envs import TaskSpec
+
+from .messages import (
+    DEFAULT_LIMITS,
+    SCHEMA_VERSION,
+    InvalidArrayError,
+    InvalidValueError,
+    Limits,
+    MalformedMessageError,
+    MessageKind,
+    Metrics,
+    MissingFieldError,
+    NonFiniteValueError,
+    OutOfRangeError,
+    Status,
+    Stop,
+    TooLargeError,
+    UnknownFieldError,
+    UnsupportedVersionError,
+    WeightMismatchError,
+    WeightTemplate,
+    WrongKindError,
+)
+
+WIRE_DTYPE = "<f4"
+"""The only array dtype on the wire: little-endian IEEE 754 float32, whatever the sender's byte order."""
+_FLOAT32_BYTES = 4
+
+_ENVELOPE_FIELDS = ("schema_version", "kind")
+_ARRAY_FIELDS = frozenset({"dtype", "shape", "data"})
+_STATS_FIELDS = frozenset({"mean", "std"})
+
+# Service and instance names become key chunks (`dcrl/<run>/status/<service>/<instance>`), so they obey the same
+# rule as run names; counter and metric names may also hold "." and "/" ("loss/critic"), as TensorBoard tags do.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+VALUE_NAME_PATTERN = re.compile(r"[A-Za-z0-9_./-]{1,128}")
+
+_EPISODE_FIELDS = (
+    "observation",
+    "achieved_goal",
+    "action",
+    "goal",
+    "desired_goal",
+    "success",
+    "exploration",
+    "policy_version",
+    "actor_id",
+)
+_POLICY_FIELDS = ("version", "actor_weights", "observation_stats", "goal_stats")
+_CURRICULUM_FIELDS = ("version", "epsilon", "test_success", "exploration_goals", "augmentation_goals")
+_TEST_RESULT_FIELDS = ("env_steps", "success_rate", "episodes", "policy_version")
+_STATUS_FIELDS = ("service", "instance", "wall_time", "counters")
+_METRICS_FIELDS = ("service", "instance", "env_steps", "values")
+_STOP_FIELDS = ("reason",)
+
+Shape = tuple[int | None, ...]
+"""An expected array shape; None marks a dimension whose size the decoder checks separately."""
+
+
+# ----------------------------------------------------------------------------------------------------- encoders
+
+
+def encode_episode(episode: Episode) -> bytes:
+    return _pack(
+        MessageKind.EPISODE,
+        {
+            "observation": _encode_array(episode.observation, "episode.observation"),
+            "achieved_goal": _encode_array(episode.achieved_goal, "episode.achieved_goal"),
+            "action": _encode_array(episode.action, "episode.action"),
+            "goal": _encode_array(episode.goal, "episode.goal"),
+            "desired_goal": _encode_array(episode.desired_goal, "episode.desired_goal"),
+            "success": bool(episode.success),
+            "exploration": bool(episode.exploration),
+            "policy_version": int(episode.policy_version),
+            "actor_id": int(episode.actor_id),
+        },
+    )
+
+
+def encode_policy(snapshot: PolicySnapshot) -> bytes:
+    return _pack(
+        MessageKind.POLICY,
+        {
+            "version": int(snapshot.version),
+            "actor_weights": {
+                name: _encode_array(array, f"policy.actor_weights[{name!r}]")
+                for name, array in snapshot.actor_weights.items()
+            },
+            "observation_stats": _encode_stats(snapshot.observation_stats, "policy.observation_stats"),
+            "goal_stats": _encode_stats(snapshot.goal_stats, "policy.goal_stats"),
+        },
+    )
+
+
+def encode_curriculum(state: CurriculumState) -> bytes:
+    return _pack(
+        MessageKind.CURRICULUM,
+        {
+            "version": int(state.version),
+            "epsilon": float(state.epsilon),
+            "test_success": float(state.test_success),
+            "exploration_goals": _encode_array(state.exploration_goals, "curriculum.exploration_goals"),
+            "augmentation_goals": _encode_array(state.augmentation_goals, "curriculum.augmentation_goals"),
+        },
+    )
+
+
+def encode_test_result(result: TestResult) -> bytes:
+    return _pack(
+        MessageKind.TEST_RESULT,
+        {
+            "env_steps": int(result.env_steps),
+            "success_rate": float(result.success_rate),
+            "episodes": int(result.episodes),
+            "policy_version": int(result.policy_version),
+        },
+    )
+
+
+def encode_status(status: Status) -> bytes:
+    return _pack(
+        MessageKind.STATUS,
+        {
+            "service": status.service,
+            "instance": status.instance,
+            "wall_time": float(status.wall_time),
+            "counters": {name: float(value) for name, value in status.counters.items()},
+        },
+    )
+
+
+def encode_metrics(metrics: Metrics) -> bytes:
+    return _pack(
+        MessageKind.METRICS,
+        {
+            "service": metrics.service,
+            "instance": metrics.instance,
+            "env_steps": int(metrics.env_steps),
+            "values": {name: float(value) for name, value in metrics.values.items()},
+        },
+    )
+
+
+def encode_stop(stop: Stop) -> bytes:
+    return _pack(MessageKind.STOP, {"reason": stop.reason})
+
+
+def _pack(kind: MessageKind, fields: dict[str, Any]) -> bytes:
+    message = {"schema_version": SCHEMA_VERSION, "kind": kind.value, **fields}
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def _encode_array(array: np.ndarray, where: str) -> dict[str, Any]:
+    # Only float32 goes on the wire: a float64 array here is a bug at the sender, better caught before it is sent.
+    if not isinstance(array, np.ndarray) or array.dtype.kind != "f" or array.dtype.itemsize != _FLOAT32_BYTES:
+        found = array.dtype if isinstance(array, np.ndarray) else type(array).__name__
+        raise InvalidArrayError(f"{where} must be a float32 numpy array to be sent, got {found}")
+    little_endian = np.ascontiguousarray(array, dtype=WIRE_DTYPE)
+    return {"dtype": WIRE_DTYPE, "shape": list(array.shape), "data": little_endian.tobytes()}
+
+
+def _encode_stats(stats: NormalizerStats, where: str) -> dict[str, Any]:
+    return {"mean": _encode_array(stats.mean, f"{where}.mean"), "std": _encode_array(stats.std, f"{where}.std")}
+
+
+# ----------------------------------------------------------------------------------------------------- decoders
+
+
+def decode_episode(payload: bytes, task: TaskSpec, limits: Limits = DEFAULT_LIMITS) -> Episode:
+    """An Episode of `task`: 1 to max_episode_steps steps, float32 arrays of the task's dims, actions in [-1, 1],
+    goals inside the task's goal box."""
+    fields = _open(payload, MessageKind.EPISODE, _EPISODE_FIELDS, limits)
+    action = _array(fields, "action", (None, task.action_dim), limits)
+    steps = action.shape[0]
+    if not 1 <= steps <= task.max_episode_steps:
+        raise InvalidArrayError(
+            f"episode.action has {steps} rows (steps); {task.env_id} allows 1 to {task.max_episode_steps}"
+        )
+    _check_range("episode.action", action, -1.0, 1.0)
+    observation = _array(fields, "observation", (steps + 1, task.observation_dim), limits)
+    achieved_goal = _array(fields, "achieved_goal", (steps + 1, task.goal_dim), limits)
+    goal = _array(fields, "goal", (task.goal_dim,), limits)
+    desired_goal = _array(fields, "desired_goal", (task.goal_dim,), limits)
+    for name, goals in (("achieved_goal", achieved_goal), ("goal", goal), ("desired_goal", desired_goal)):
+        _check_goal_box(f"episode.{name}", goals, task)
+    return Episode(
+        observation=observation,
+        achieved_goal=achieved_goal,
+        action=action,
+        goal=goal,
+        desired_goal=desired_goal,
+        success=_boolean(fields, "episode", "success"),
+        exploration=_boolean(fields, "episode", "exploration"),
+        policy_version=_integer(fields, "episode", "policy_version", minimum=0),
+        actor_id=_integer(fields, "episode", "actor_id", minimum=0),
+    )
+
+
+def decode_policy(
+    payload: bytes, task: TaskSpec, template: WeightTemplate, limits: Limits = DEFAULT_LIMITS
+) -> PolicySnapshot:
+    """A PolicySnapshot whose weights have exactly the names and shapes of `template` (the receiving actor network's
+    state_dict), so a weight of the wrong architecture never reaches a policy."""
+    fields = _open(payload, MessageKind.POLICY, _POLICY_FIELDS, limits)
+    version = _integer(fields, "policy", "version", minimum=0)
+    weights = _mapping(fields["actor_weights"], "policy.actor_weights", limits.max_weight_tensors)
+    missing = sorted(set(template) - set(weights))
+    unexpected = sorted(set(weights) - set(template))
+    if missing or unexpected:
+        raise WeightMismatchError(
+            f"policy.actor_weights do not fit the receiving network: missing {missing}, unexpected {unexpected}; "
+            "the learner and the actors must build the actor with the same hidden_size and hidden_layers"
+        )
+    actor_weights: dict[str, np.ndarray] = {}
+    for name, expected_shape in template.items():
+        where = f"policy.actor_weights[{name!r}]"
+        array = _decode_array(weights[name], where, None, limits)
+        if array.shape != tuple(expected_shape):
+            raise WeightMismatchError(
+                f"{where} has shape {array.shape}; the receiving network needs {tuple(expected_shape)} "
+                "(same hidden_size and hidden_layers on learner and actors)"
+            )
+        actor_weights[name] = array
+    return PolicySnapshot(
+        version=version,
+        actor_weights=actor_weights,
+        observation_stats=_decode_stats(
+            fields["observation_stats"], "policy.observation_stats", task.observation_dim, limits
+        ),
+        goal_stats=_decode_stats(fields["goal_stats"], "policy.goal_stats", task.goal_dim, limits),
+    )
+
+
+def decode_curriculum(payload: bytes, task: TaskSpec, limits: Limits = DEFAULT_LIMITS) -> CurriculumState:
+    """A CurriculumState: epsilon and test_success in [0, 1], at most `limits.max_goals` goals per array, every goal
+    inside the task's goal box (K = 0 rows before the first fit)."""
+    fields = _open(payload, MessageKind.CURRICULUM, _CURRICULUM_FIELDS, limits)
+    goal_arrays = {}
+    for name in ("exploration_goals", "augmentation_goals"):
+        goals = _array(fields, name, (None, task.goal_dim), limits)
+        if goals.shape[0] > limits.max_goals:
+            raise TooLargeError(f"curriculum.{name} has {goals.shape[0]} goals; allowed: at most {limits.max_goals}")
+        _check_goal_box(f"curriculum.{name}", goals, task)
+        goal_arrays[name] = goals
+    return CurriculumState(
+        version=_integer(fields, "curriculum", "version", minimum=0),
+        epsilon=_number(fields, "curriculum", "epsilon", 0.0, 1.0),
+        test_success=_number(fields, "curriculum", "test_success", 0.0, 1.0),
+        exploration_goals=goal_arrays["exploration_goals"],
+        augmentation_goals=goal_arrays["augmentation_goals"],
+    )
+
+
+def decode_test_result(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> TestResult:
+    fields = _open(payload, MessageKind.TEST_RESULT, _TEST_RESULT_FIELDS, limits)
+    return TestResult(
+        env_steps=_integer(fields, "test_result", "env_steps", minimum=0),
+        success_rate=_number(fields, "test_result", "success_rate", 0.0, 1.0),
+        episodes=_integer(fields, "test_result", "episodes", minimum=1),
+        policy_version=_integer(fields, "test_result", "policy_version", minimum=0),
+    )
+
+
+def decode_status(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Status:
+    fields = _open(payload, MessageKind.STATUS, _STATUS_FIELDS, limits)
+    return Status(
+        service=_name(fields, "status", "service"),
+        instance=_name(fields, "status", "instance"),
+        wall_time=_number(fields, "status", "wall_time", 0.0, math.inf),
+        counters=_scalar_map(fields["counters"], "status.counters", limits),
+    )
+
+
+def decode_metrics(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Metrics:
+    fields = _open(payload, MessageKind.METRICS, _METRICS_FIELDS, limits)
+    return Metrics(
+        service=_name(fields, "metrics", "service"),
+        instance=_name(fields, "metrics", "instance"),
+        env_steps=_integer(fields, "metrics", "env_steps", minimum=0),
+        values=_scalar_map(fields["values"], "metrics.values", limits),
+    )
+
+
+def decode_stop(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Stop:
+    fields = _open(payload, MessageKind.STOP, _STOP_FIELDS, limits)
+    return Stop(reason=_text(fields["reason"], "stop.reason", limits))
+
+
+# ------------------------------------------------------------------------------------------- decoding helpers
+
+
+def _open(payload: bytes, kind: MessageKind, field_names: tuple[str, ...], limits: Limits) -> dict[str, Any]:
+    """Parse the payload and check its envelope and exact field set; the fields' values are checked by the caller."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise MalformedMessageError(f"a {kind} payload must be bytes, got {type(payload).__name__}")
+    size = len(payload) if not isinstance(payload, memoryview) else payload.nbytes
+    if size > limits.max_payload_bytes:
+        raise TooLargeError(f"{kind} payload of {size} bytes; allowed: at most {limits.max_payload_bytes} bytes")
+    message = _unpack(payload, kind, limits)
+    if not isinstance(message, dict):
+        raise MalformedMessageError(f"a {kind} message must be a msgpack map, got {type(message).__name__}")
+    non_text_keys = [key for key in message if not isinstance(key, str)]
+    if non_text_keys:
+        raise MalformedMessageError(f"{kind} message has a non-string field name {non_text_keys[0]!r}")
+
+    if "schema_version" not in message:
+        raise MissingFieldError(f"{kind} message lacks 'schema_version'; allowed: the integer {SCHEMA_VERSION}")
+    version = message["schema_version"]
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise MalformedMessageError(
+            f"{kind} message has schema_version {version!r}; allowed: the integer {SCHEMA_VERSION}"
+        )
+    if version != SCHEMA_VERSION:
+        raise UnsupportedVersionError(
+            f"{kind} message has schema_version {version}; this code speaks only version {SCHEMA_VERSION} "
+            "(every service of a run must run the same dcrl protocol version)"
+        )
+    if "kind" not in message:
+        raise MissingFieldError(f"message lacks 'kind'; allowed: {kind.value!r} on this key")
+    found_kind = message["kind"]
+    if found_kind != kind.value:
+        known = ", ".join(repr(k.value) for k in MessageKind)
+        raise WrongKindError(f"message of kind {found_kind!r} where {kind.value!r} is expected (known kinds: {known})")
+
+    expected = set(_ENVELOPE_FIELDS) | set(field_names)
+    missing = [name for name in (*_ENVELOPE_FIELDS, *field_names) if name not in message]
+    if missing:
+        raise MissingFieldError(f"{kind} message lacks {missing}; a {kind} has exactly {sorted(expected)}")
+    unknown = sorted(set(message) - expected)
+    if unknown:
+        raise UnknownFieldError(
+            f"{kind} message has unknown fields {unknown}; a {kind} of schema_version {SCHEMA_VERSION} has exactly "
+            f"{sorted(expected)}"
+        )
+    return message
+
+
+def _unpack(payload: bytes | bytearray | memoryview, kind: MessageKind, limits: Limits) -> Any:
+    try:
+        return msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            use_list=True,
+            max_bin_len=limits.max_payload_bytes,
+            max_str_len=4 * limits.max_text_chars,  # UTF-8 takes at most 4 bytes per character
+            max_array_len=1024,  # only array shapes are lists; their length is checked precisely later
+            max_map_len=max(limits.max_weight_tensors, limits.max_counters, 16),
+            max_ext_len=0,  # no extension types (timestamps included) belong to this contract
+        )
+    except (msgpack.UnpackException, ValueError, TypeError, OverflowError) as error:
+        # msgpack signals its length caps with a plain ValueError whose text reads "N exceeds max_xxx_len(M)".
+        if "exceeds max_" in str(error):
+            raise TooLargeError(f"{kind} payload exceeds a size cap: {error}") from None
+        raise MalformedMessageError(
+            f"{kind} payload is not a valid msgpack message: {type(error).__name__}: {error}"
+        ) from None
+
+
+def _integer(fields: Mapping[str, Any], kind: str, name: str, minimum: int) -> int:
+    value = fields[name]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MalformedMessageError(f"{kind}.{name} = {value!r}; allowed: an integer >= {minimum}")
+    if value < minimum:
+        raise OutOfRangeError(f"{kind}.{name} = {value}; allowed: an integer >= {minimum}")
+    return value
+
+
+def _number(fields: Mapping[str, Any], kind: str, name: str, low: float, high: float) -> float:
+    value = fields[name]
+    # Integers are accepted for float fields: a client in another language may well write 1 for 1.0.
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MalformedMessageError(f"{kind}.{name} = {value!r}; allowed: a number from {low} to {high}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise NonFiniteValueError(f"{kind}.{name} = {number}; allowed: a finite number from {low} to {high}")
+    if not low <= number <= high:
+        raise OutOfRangeError(f"{kind}.{name} = {number}; allowed: {low} to {high} inclusive")
+    return number
+
+
+def _boolean(fields: Mapping[str, Any], kind: str, name: str) -> bool:
+    value = fields[name]
+    if not isinstance(value, bool):
+        raise MalformedMessageError(f"{kind}.{name} = {value!r}; allowed: true or false (msgpack bool)")
+    return value
+
+
+def _text(value: Any, where: str, limits: Limits) -> str:
+    if not isinstance(value, str):
+        raise MalformedMessageError(f"{where} = {value!r}; allowed: a string")
+    if len(value) > limits.max_text_chars:
+        raise TooLargeError(f"{where} has {len(value)} characters; allowed: at most {limits.max_text_chars}")
+    return value
+
+
+def _name(fields: Mapping[str, Any], kind: str, name: str) -> str:
+    value = fields[name]
+    if not isinstance(value, str):
+        raise MalformedMessageError(f"{kind}.{name} = {value!r}; allowed: a string of 1 to 64 of [A-Za-z0-9_-]")
+    if not NAME_PATTERN.fullmatch(value):
+        raise InvalidValueError(f"{kind}.{name} = {value[:80]!r}; allowed: 1 to 64 characters of [A-Za-z0-9_-]")
+    return value
+
+
+def _mapping(value: Any, where: str, max_entries: int) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise MalformedMessageError(f"{where} must be a map, got {type(value).__name__}")
+    if len(value) > max_entries:
+        raise TooLargeError(f"{where} has {len(value)} entries; allowed: at most {max_entries}")
+    for key in value:
+        if not isinstance(key, str):
+            raise MalformedMessageError(f"{where} has a non-string key {key!r}")
+    return value
+
+
+def _scalar_map(value: Any, where: str, limits: Limits) -> dict[str, float]:
+    entries = _mapping(value, where, limits.max_counters)
+    result: dict[str, float] = {}
+    for name in entries:
+        if not VALUE_NAME_PATTERN.fullmatch(name):
+            raise InvalidValueError(
+                f"{where} has the name {name[:80]!r}; allowed: 1 to 128 characters of [A-Za-z0-9_./-]"
+            )
+        result[name] = _number(entries, where, name, -math.inf, math.inf)
+    return result
+
+
+def _array(fields: Mapping[str, Any], name: str, shape: Shape, limits: Limits) -> np.ndarray:
+    kind = fields["kind"]
+    return _decode_array(fields[name], f"{kind}.{name}", shape, limits)
+
+
+def _decode_array(value: Any, where: str, shape: Shape | None, limits: Limits) -> np.ndarray:
+    """A writable native float32 array from {dtype, shape, data}, all finite, with `shape`'s rank and fixed sizes
+    (any shape for None: the caller compares it, as policy weights are compared with their template)."""
+    if not isinstance(value, dict):
+        raise InvalidArrayError(f"{where} must be an array map {{dtype, shape, data}}, got {type(value).__name__}")
+    if set(value) != _ARRAY_FIELDS:
+        raise InvalidArrayError(
+            f"{where} has the fields {sorted(map(str, value))}; an array has exactly dtype, shape, data"
+        )
+    dtype, dims, data = value["dtype"], value["shape"], value["data"]
+    if dtype != WIRE_DTYPE:
+        raise InvalidArrayError(f"{where} has dtype {dtype!r}; allowed: {WIRE_DTYPE!r} (little-endian float32)")
+    if not isinstance(dims, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dims):
+        raise InvalidArrayError(f"{where} has shape {dims!r}; allowed: a list of integers >= 0")
+    if len(dims) > limits.max_array_dims:
+        raise TooLargeError(f"{where} has {len(dims)} dimensions; allowed: at most {limits.max_array_dims}")
+    elements = math.prod(dims)
+    if elements > limits.max_array_elements:
+        raise TooLargeError(f"{where} has {elements} elements; allowed: at most {limits.max_array_elements}")
+    if not isinstance(data, bytes):
+        raise InvalidArrayError(f"{where}.data must be msgpack bin, got {type(data).__name__}")
+    if len(data) != elements * _FLOAT32_BYTES:
+        raise InvalidArrayError(
+            f"{where}.data holds {len(data)} bytes; shape {tuple(dims)} of float32 needs {elements * _FLOAT32_BYTES}"
+        )
+    if shape is not None and (
+        len(dims) != len(shape) or any(w not in (None, d) for w, d in zip(shape, dims, strict=True))
+    ):
+        wanted = tuple("any" if size is None else size for size in shape)
+        raise InvalidArrayError(f"{where} has shape {tuple(dims)}; allowed: {wanted}")
+    # astype copies: the result owns writable memory in native byte order instead of viewing the payload.
+    array = np.frombuffer(data, dtype=WIRE_DTYPE).astype(np.float32).reshape(dims)
+    if not np.isfinite(array).all():
+        raise NonFiniteValueError(f"{where} holds NaN or infinity; allowed: finite float32 values")
+    return array
+
+
+def _decode_stats(value: Any, where: str, dim: int, limits: Limits) -> NormalizerStats:
+    if not isinstance(value, dict):
+        raise MalformedMessageError(f"{where} must be a map {{mean, std}}, got {type(value).__name__}")
+    if set(value) != _STATS_FIELDS:
+        raise MalformedMessageError(f"{where} has the fields {sorted(map(str, value))}; allowed: exactly mean, std")
+    mean = _decode_array(value["mean"], f"{where}.mean", (dim,), limits)
+    std = _decode_array(value["std"], f"{where}.std", (dim,), limits)
+    if not (std > 0).all():
+        raise OutOfRangeError(f"{where}.std has values <= 0 (min {float(std.min())}); allowed: > 0 (floored at eps)")
+    return NormalizerStats(mean=mean, std=std)
+
+
+def _check_range(where: str, array: np.ndarray, low: float, high: float) -> None:
+    if array.size and not ((array >= low).all() and (array <= high).all()):
+        raise OutOfRangeError(f"{where} spans [{array.min()}, {array.max()}]; allowed: {low} to {high}")
+
+
+def _check_goal_box(where: str, goals: np.ndarray, task: TaskSpec) -> None:
+    low = np.asarray(task.goal_low, dtype=np.float32)
+    high = np.asarray(task.goal_high, dtype=np.float32)
+    if goals.size and not ((goals >= low).all() and (goals <= high).all()):
+        raise OutOfRangeError(
+            f"{where} has a goal outside the goal box of {task.env_id}; allowed: {task.goal_low} to {task.goal_high}"
+        )
