@@ -5,6 +5,7 @@
 
 from .codec import (
     WIRE_DTYPE,
+    decode_credits,
     decode_curriculum,
     decode_episode,
     decode_metrics,
@@ -12,6 +13,7 @@ from .codec import (
     decode_status,
     decode_stop,
     decode_test_result,
+    encode_credits,
     encode_curriculum,
     encode_episode,
     encode_metrics,
@@ -24,6 +26,7 @@ from .keys import InvalidKeyNameError, Keys, Service, check_chunk
 from .messages import (
     DEFAULT_LIMITS,
     SCHEMA_VERSION,
+    Credits,
     InvalidArrayError,
     InvalidKeyError,
     InvalidValueError,

@@ -27,6 +27,7 @@ from .messages import (
     Limits,
     MalformedMessageError,
     MessageKind,
+    Credits,
     Metrics,
     MissingFieldError,
     NonFiniteValueError,
@@ -71,6 +72,7 @@ _TEST_RESULT_FIELDS = ("env_steps", "success_rate", "episodes", "policy_version"
 _STATUS_FIELDS = ("service", "instance", "wall_time", "counters")
 _METRICS_FIELDS = ("service", "instance", "env_steps", "values")
 _STOP_FIELDS = ("reason",)
+_CREDITS_FIELDS = ("learner_instance", "inserted")
 
 Shape = tuple[int | None, ...]
 """An expected array shape; None marks a dimension whose size the decoder checks separately."""
@@ -162,6 +164,16 @@ def encode_metrics(metrics: Metrics) -> bytes:
 
 def encode_stop(stop: Stop) -> bytes:
     return _pack(MessageKind.STOP, {"reason": stop.reason})
+
+
+def encode_credits(credits: Credits) -> bytes:
+    return _pack(
+        MessageKind.CREDITS,
+        {
+            "learner_instance": credits.learner_instance,
+            "inserted": {str(actor_id): int(count) for actor_id, count in credits.inserted.items()},
+        },
+    )
 
 
 def _pack(kind: MessageKind, fields: dict[str, Any]) -> bytes:
@@ -303,6 +315,17 @@ def decode_metrics(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Metrics:
 def decode_stop(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Stop:
     fields = _open(payload, MessageKind.STOP, _STOP_FIELDS, limits)
     return Stop(reason=_text(fields["reason"], "stop.reason", limits))
+
+
+def decode_credits(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Credits:
+    fields = _open(payload, MessageKind.CREDITS, _CREDITS_FIELDS, limits)
+    entries = _mapping(fields["inserted"], "credits.inserted", limits.max_counters)
+    inserted: dict[int, int] = {}
+    for actor in entries:
+        if not (actor.isascii() and actor.isdigit() and len(actor) <= 18):
+            raise InvalidValueError(f"credits.inserted has the key {actor[:80]!r}; allowed: an actor id, 0 to 2^62")
+        inserted[int(actor)] = _integer(entries, "credits.inserted", actor, minimum=0)
+    return Credits(learner_instance=_name(fields, "credits", "learner_instance"), inserted=inserted)
 
 
 # ------------------------------------------------------------------------------------------- decoding helpers

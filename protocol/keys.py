@@ -12,6 +12,7 @@
 | dcrl/<run>/latest/policy                   | policy (reply)  | learner's queryable  | late joiners' get    |
 | dcrl/<run>/latest/curriculum               | curriculum (rep)| curriculum's queryab.| late joiners' get    |
 | dcrl/<run>/control/stop                    | stop            | launcher, any user   | every service        |
+| dcrl/<run>/credits                         | credits         | learner              | actors               |
 
 A late joiner sends one `get` on `latest_query` (`dcrl/<run>/latest/*`) and receives the newest policy and
 curriculum state at once, one reply per queryable. protocol/README.md has the full contract.
@@ -113,6 +114,11 @@ class Keys:
     def test_results(self) -> str:
         """Evaluator -> curriculum: test success of the deterministic policy after each epoch."""
         return f"{self.root}/test_results"
+
+    @property
+    def credits(self) -> str:
+        """Learner -> actors: episodes inserted per actor, the flow control that pauses actors that run ahead."""
+        return f"{self.root}/credits"
 
     # --- late joiners ----------------------------------------------------------------------------------------------
 

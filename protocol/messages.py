@@ -27,6 +27,7 @@ class MessageKind(enum.StrEnum):
     STATUS = "status"
     METRICS = "metrics"
     STOP = "stop"
+    CREDITS = "credits"
 
 
 WeightTemplate = Mapping[str, tuple[int, ...]]
@@ -82,6 +83,18 @@ class Metrics:
     instance: str
     env_steps: int  # the run's env steps the values belong to (the x axis of every plot)
     values: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Credits:
+    """Flow control, learner -> actors: how many episodes of each actor the learner has inserted into its replay.
+
+    An actor keeps at most a window of episodes published but not yet inserted; when the learner falls behind the
+    samples-per-insert ratio it holds episodes back, the window fills and the actor pauses. Nothing is dropped.
+    """
+
+    learner_instance: str  # a new instance (a restarted learner) starts every count from zero
+    inserted: dict[int, int]  # actor id -> episodes of that actor inserted so far
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ from dcrl.protocol import (
     SessionConfig,
     SessionError,
     Status,
+    Credits,
     Stop,
     TooLargeError,
     UnknownFieldError,
@@ -59,6 +60,7 @@ from dcrl.protocol import (
     decode_metrics,
     decode_policy,
     decode_status,
+    decode_credits,
     decode_stop,
     decode_test_result,
     encode_curriculum,
@@ -66,6 +68,7 @@ from dcrl.protocol import (
     encode_metrics,
     encode_policy,
     encode_status,
+    encode_credits,
     encode_stop,
     encode_test_result,
     open_session,
@@ -159,6 +162,11 @@ scalars = st.dictionaries(
 statuses = st.builds(Status, service=names, instance=names, wall_time=st.floats(0.0, 4e9), counters=scalars)
 metrics_messages = st.builds(Metrics, service=names, instance=names, env_steps=VERSIONS, values=scalars)
 stops = st.builds(Stop, reason=st.text(max_size=200))
+credit_messages = st.builds(
+    Credits,
+    learner_instance=st.from_regex(NAME_PATTERN, fullmatch=True),
+    inserted=st.dictionaries(st.integers(0, 2**40), st.integers(0, 2**40), max_size=20),
+)
 
 
 def assert_same(decoded: Any, original: Any) -> None:
@@ -224,6 +232,22 @@ def test_metrics_round_trip(metrics: Metrics) -> None:
 @given(stops)
 def test_stop_round_trip(stop: Stop) -> None:
     assert_same(decode_stop(encode_stop(stop)), stop)
+
+
+@FAST
+@given(credit_messages)
+def test_credits_round_trip(credits: Credits) -> None:
+    assert decode_credits(encode_credits(credits)) == credits
+
+
+def test_credits_refuse_bad_actor_ids_and_counts() -> None:
+    good = encode_credits(Credits("learner-1", {0: 3}))
+    with pytest.raises(InvalidValueError, match="actor id"):
+        decode_credits(changed(good, inserted={"-1": 2}))
+    with pytest.raises(OutOfRangeError):
+        decode_credits(changed(good, inserted={"0": -2}))
+    with pytest.raises(MalformedMessageError):
+        decode_credits(changed(good, inserted={"0": 1.5}))
 
 
 def fetch_episode(steps: int = 50) -> Episode:
@@ -324,6 +348,7 @@ VALID: dict[str, tuple[bytes, Callable[[bytes], Any]]] = {
     "status": (encode_status(Status("actor", "0", 1.7e9, {"env_steps": 100.0, "rejected": 0.0})), decode_status),
     "metrics": (encode_metrics(Metrics("learner", "0", 500, {"loss/critic": 0.1})), decode_metrics),
     "stop": (encode_stop(Stop("total_env_steps reached")), decode_stop),
+    "credits": (encode_credits(Credits("learner-1", {0: 4, 1: 3})), decode_credits),
 }
 KINDS = sorted(VALID)
 
