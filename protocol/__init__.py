@@ -67,6 +67,9 @@ from .session import (
 )
 
 __all__ = [
+    "Credits",
+    "decode_credits",
+    "encode_credits",
     "CURRICULUM_QOS",
     "DEFAULT_LIMITS",
     "EPISODE_QOS",

@@ -22,12 +22,12 @@ from dcrl.envs import TaskSpec
 from .messages import (
     DEFAULT_LIMITS,
     SCHEMA_VERSION,
+    Credits,
     InvalidArrayError,
     InvalidValueError,
     Limits,
     MalformedMessageError,
     MessageKind,
-    Credits,
     Metrics,
     MissingFieldError,
     NonFiniteValueError,
