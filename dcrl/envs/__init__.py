@@ -11,3 +11,6 @@ from dcrl.envs.factory import (
 )
 
 __all__ = ["TASKS", "RewardFunction", "TaskSpec", "make_env", "make_reward_function", "register_task", "task_spec"]
+
+# The paper's tasks register with gymnasium on import, so `import dcrl.envs` is enough for gymnasium.make.
+from dcrl.envs import paper  # noqa: E402, F401

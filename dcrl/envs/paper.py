@@ -7,7 +7,7 @@ Importing this module registers them with gymnasium under the `dcrl/` namespace 
 | `dcrl/FetchPushObstacle-v0` | FetchPush-v4               | two walls split the table, the block must go via the gap |
 | `dcrl/FetchPnPInAir-v0`     | FetchPickAndPlace-v4       | every goal 0.20 to 0.45 m above the table                |
 | `dcrl/FetchPnPObstacle-v0`  | FetchPickAndPlace-v4       | a wall across the table between the start and the goals  |
-| `dcrl/FetchThrowBall-v0`    | a larger Fetch table scene | a bouncy ball held in the gripper, goals out of reach     |
+| `dcrl/FetchThrowBall-v0`    | a larger Fetch table scene | a bouncy ball held in the gripper, goals out of reach    |
 
 The geometry and the start and goal distributions are those of /work/shared/notes/envs.md (read from the first
 author's public environment code); the scenes are this package's XML in `assets/`, which include gymnasium-robotics'
@@ -97,7 +97,7 @@ def _camera(
 PUSH_OBSTACLE_CAMERA = _camera(1.5, 215.0, -50.0, (1.25, 0.75, 0.42))
 PNP_IN_AIR_CAMERA = _camera(1.4, 150.0, -20.0, (1.3, 0.75, 0.6))
 PNP_OBSTACLE_CAMERA = _camera(1.4, 150.0, -30.0, (1.3, 0.75, 0.5))
-THROW_CAMERA = _camera(1.9, 150.0, -28.0, (1.3, 0.75, 0.45))
+THROW_CAMERA = _camera(1.6, 150.0, -25.0, (1.25, 0.75, 0.5))
 
 _GRIPPER_OPEN = 1.0
 _GRIPPER_CLOSED = -1.0
@@ -282,7 +282,7 @@ class FetchPnPInAirEnv(MujocoFetchPickAndPlaceEnv):
 
 
 class FetchPnPObstacleEnv(_SceneFetchEnv, EzPickle):
-    """FetchPickAndPlace with a 5 cm-high wall across the table at y = 0.8, between the block and the goals.
+    """FetchPickAndPlace with a 10 cm-high wall across the table at y = 0.8, between the block and the goals.
 
     The block starts on the near side (y at most 0.74), at least 0.1 m from the gripper; goals lie beyond the wall
     (y 0.875 to 1.075), half of them on the table and half lifted by U(0, 0.35): the block must be carried over.
@@ -401,7 +401,7 @@ class FetchThrowBallEnv(_SceneFetchEnv, EzPickle):
     def ball_is_held(self) -> bool:
         """Whether both fingers touch the ball and nothing else does."""
         ball = self._model_names.geom_name2id["object0"]
-        touching = set()
+        touching: set[int] = set()
         for contact in self.data.contact[: self.data.ncon]:
             if ball in (contact.geom1, contact.geom2):
                 other = contact.geom2 if contact.geom1 == ball else contact.geom1

@@ -15,7 +15,10 @@ import struct
 import zlib
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
+
+import dcrl.envs.paper  # noqa: F401  (registers the dcrl/ ids)
 
 PAPER_TASK_IDS = (
     "dcrl/FetchPushObstacle-v0",
@@ -36,10 +39,6 @@ def image_name(env_id: str) -> str:
 
 def render_task(env_id: str, width: int, height: int, seed: int) -> np.ndarray:
     """One RGB frame (height x width x 3, uint8) of the task right after `reset(seed=seed)`."""
-    import gymnasium as gym
-
-    import dcrl.envs.paper  # noqa: F401  (registers the dcrl/ ids)
-
     env = gym.make(env_id, render_mode="rgb_array", width=width, height=height)
     try:
         env.reset(seed=seed)
@@ -90,7 +89,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--env", action="append", choices=PAPER_TASK_IDS, help="one task (repeatable); default all")
     args = parser.parse_args(argv)
 
-    # Both are read when the first renderer is made (gymnasium's MujocoRenderer, mujoco.osmesa), not at import.
+    # Read when the first renderer is made (gymnasium's MujocoRenderer picks the backend, mujoco.osmesa checks
+    # PYOPENGL_PLATFORM), not when mujoco or gymnasium is imported: setting them here is early enough.
     backend = os.environ.setdefault("MUJOCO_GL", "osmesa")
     if backend in ("osmesa", "egl"):
         os.environ.setdefault("PYOPENGL_PLATFORM", backend)

@@ -44,6 +44,13 @@
 			castshadow="false" pos="0 0 4" dir="0 0 -1"/>
 	</worldbody>
 
+	<!-- The block meets a wall through a stiff contact: under the arm's push (the mocap weld is far stronger than any
+	     contact), MuJoCo's default soft contact lets the block sink 3 cm into the 4 cm-thick wall. The gripper keeps
+	     the default contact with the walls, as in the author's scene. -->
+	<contact>
+		<pair geom1="object0" geom2="wall0" solref="0.005 1" solimp="0.99 0.999 0.001"/>
+	</contact>
+
 	<actuator>
 		<position name="robot0:l_gripper_finger_joint" joint="robot0:l_gripper_finger_joint" ctrllimited="true"
 			ctrlrange="0 0.2" kp="30000" user="1"/>

@@ -44,4 +44,12 @@
 		<light name="light0" directional="true" ambient="0.2 0.2 0.2" diffuse="0.8 0.8 0.8" specular="0.3 0.3 0.3"
 			castshadow="false" pos="0 0 4" dir="0 0 -1"/>
 	</worldbody>
+	<!-- The block meets a wall through a stiff contact: under the arm's push (the mocap weld is far stronger than any
+	     contact), MuJoCo's default soft contact lets the block sink 3 cm into the 4 cm-thick wall. The gripper keeps
+	     the default contact with the walls, as in the author's scene: it yields by about a millimetre, enough for the
+	     Fetch palm (12.2 cm wide) to follow the block through the 12 cm gap. -->
+	<contact>
+		<pair geom1="object0" geom2="wall0" solref="0.005 1" solimp="0.99 0.999 0.001"/>
+		<pair geom1="object0" geom2="wall1" solref="0.005 1" solimp="0.99 0.999 0.001"/>
+	</contact>
 </mujoco>
