@@ -7,6 +7,7 @@ Settings come from, in rising precedence: the defaults of `RunConfig`, a `--conf
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tomllib
 from pathlib import Path
@@ -139,7 +140,7 @@ def train(
     else:
         from dcrl.launch import run_local
 
-        run_local(config)
+        raise typer.Exit(code=run_local(config))
 
 
 def run_serial(config: RunConfig) -> None:
@@ -182,3 +183,173 @@ def main() -> None:
     except ConfigError as error:
         typer.secho(f"error: {error}", fg=typer.colors.RED, err=True)
         sys.exit(2)
+
+
+# --- the services -----------------------------------------------------------------------------------------------
+
+RunName = Annotated[str, typer.Option("--run", help="Run namespace: every key lives under dcrl/<run>/.")]
+ModeOption = Annotated[str | None, typer.Option("--mode", help="Zenoh mode: peer (default), client or router.")]
+ConnectOption = Annotated[
+    list[str] | None, typer.Option("--connect", help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447; repeat.")
+]
+ListenOption = Annotated[
+    list[str] | None, typer.Option("--listen", help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447; repeat.")
+]
+ZenohConfigOption = Annotated[
+    Path | None,
+    typer.Option("--zenoh-config", help="Zenoh json5 config file (TLS, auth, ...); default $ZENOH_CONFIG."),
+]
+PortOption = Annotated[
+    int, typer.Option("--port", help="Loopback rendezvous port when no endpoint is given (one machine).")
+]
+LogLevel = Annotated[str, typer.Option("--log-level", help="debug, info, warning or error.")]
+
+
+def session_config(
+    mode: str | None, connect: list[str] | None, listen: list[str] | None, zenoh_config: Path | None, port: int
+):
+    from dcrl.protocol.session import SessionConfig
+
+    return SessionConfig(
+        mode=mode,  # type: ignore[arg-type]
+        connect=tuple(connect or ()),
+        listen=tuple(listen or ()),
+        config_file=zenoh_config,
+        loopback_port=port,
+    )
+
+
+def service_setup(
+    config_file: Path | None,
+    env: str | None,
+    seed: int | None,
+    run: str,
+    mode: str | None,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    zenoh_config: Path | None,
+    port: int,
+    log_level: str,
+):
+    from dcrl.protocol import Keys
+    from dcrl.services.runtime import configure_logging
+
+    try:
+        config = build_config(config_file, {"env_id": env, "seed": seed})
+        keys = Keys(run)
+        session = session_config(mode, connect, listen, zenoh_config, port)
+    except ConfigError as error:
+        raise fail(str(error)) from None
+    configure_logging(log_level)
+    return config, keys, session
+
+
+@app.command()
+def learner(
+    config_file: ConfigFile = None,
+    env: EnvOption = None,
+    seed: SeedOption = None,
+    run: RunName = "default",
+    run_dir: Annotated[Path | None, typer.Option(help="Run folder for metrics and checkpoints.")] = None,
+    mode: ModeOption = None,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
+    port: PortOption = 7447,
+    log_level: LogLevel = "info",
+) -> None:
+    """The DDPG + HER learner: takes episodes, trains at the samples-per-insert ratio, broadcasts weights,
+    evaluates every epoch and writes the run folder."""
+    from dcrl.runs import RunFolder, default_run_dir
+    from dcrl.services.learner.service import run_learner
+    from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
+
+    config, keys, session = service_setup(
+        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
+    )
+    folder = RunFolder(run_dir or config.run_dir or default_run_dir(config), config)
+    try:
+        with ServiceRuntime("learner", f"learner-{os.getpid()}", keys, session) as runtime:
+            install_signal_handlers(runtime.request_stop)
+            run_learner(config, runtime, folder)
+    finally:
+        folder.close()
+
+
+@app.command()
+def curriculum(
+    config_file: ConfigFile = None,
+    env: EnvOption = None,
+    seed: SeedOption = None,
+    run: RunName = "default",
+    mode: ModeOption = None,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
+    port: PortOption = 7447,
+    log_level: LogLevel = "info",
+) -> None:
+    """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change."""
+    from dcrl.services.curriculum.service import run_curriculum
+    from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
+
+    config, keys, session = service_setup(
+        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
+    )
+    with ServiceRuntime("curriculum", "0", keys, session) as runtime:
+        install_signal_handlers(runtime.request_stop)
+        run_curriculum(config, runtime)
+
+
+@app.command()
+def actor(
+    n: Annotated[int, typer.Option("--n", min=1, help="Rollout processes to start.")] = 1,
+    first_id: Annotated[
+        int | None, typer.Option("--first-id", min=0, help="Id (and seed stream) of the first; default random.")
+    ] = None,
+    config_file: ConfigFile = None,
+    env: EnvOption = None,
+    seed: SeedOption = None,
+    run: RunName = "default",
+    mode: ModeOption = None,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
+    port: PortOption = 7447,
+    log_level: LogLevel = "info",
+) -> None:
+    """N rollout actors: play episodes with the newest policy, pursue exploration goals with probability epsilon,
+    publish whole episodes."""
+    from dcrl.services.actor.service import random_actor_id, run_actor_group
+
+    config, keys, session = service_setup(
+        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
+    )
+    start = first_id if first_id is not None else random_actor_id()
+    raise typer.Exit(code=run_actor_group(config, session, keys.run, n, start, log_level))
+
+
+@app.command()
+def router(
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
+    port: PortOption = 7447,
+    log_level: LogLevel = "info",
+) -> None:
+    """A Zenoh router in this Python process, for hosts without the zenohd binary: services connect to it."""
+    import threading
+
+    from dcrl.protocol.session import open_session
+    from dcrl.services.runtime import configure_logging, install_signal_handlers
+
+    configure_logging(log_level)
+    try:
+        session = session_config("router", None, listen, zenoh_config, port)
+    except ConfigError as error:
+        raise fail(str(error)) from None
+    stop = threading.Event()
+    install_signal_handlers(lambda reason: stop.set())
+    with open_session(session):
+        typer.echo(f"router listening on {', '.join(listen or [f'tcp/127.0.0.1:{port}'])}")
+        while not stop.is_set():
+            stop.wait(0.5)

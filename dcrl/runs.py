@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from dcrl.config import RunConfig
@@ -39,6 +39,62 @@ class EpochMetrics:
 
 
 METRIC_COLUMNS = [f.name for f in fields(EpochMetrics)]
+
+
+@dataclass
+class EpochTally:
+    """Running sums over one epoch, turned into an `EpochMetrics` row at its evaluation."""
+
+    started: float = field(default_factory=time.perf_counter)
+    episodes: int = 0
+    successes: int = 0
+    explorations: int = 0
+    policy_lag: int = 0
+    updates: int = 0
+    critic_loss: float = 0.0
+    actor_loss: float = 0.0
+    mean_q: float = 0.0
+
+    def add_episode(self, success: bool, exploration: bool, policy_lag: int) -> None:
+        self.episodes += 1
+        self.successes += int(success)
+        self.explorations += int(exploration)
+        self.policy_lag += policy_lag
+
+    def add_update(self, critic_loss: float, actor_loss: float, mean_q: float) -> None:
+        self.updates += 1
+        self.critic_loss += critic_loss
+        self.actor_loss += actor_loss
+        self.mean_q += mean_q
+
+    @property
+    def mean_policy_lag(self) -> float:
+        return _mean(self.policy_lag, self.episodes)
+
+    def close(
+        self, env_steps: int, episodes: int, updates: int, run_seconds: float, test_success: float, epsilon: float
+    ) -> EpochMetrics:
+        epoch_seconds = max(time.perf_counter() - self.started, 1e-9)
+        return EpochMetrics(
+            env_steps=env_steps,
+            episodes=episodes,
+            updates=updates,
+            wall_seconds=round(run_seconds, 3),
+            test_success=test_success,
+            train_success=_mean(self.successes, self.episodes),
+            epsilon=epsilon,
+            exploration_fraction=_mean(self.explorations, self.episodes),
+            policy_lag=self.mean_policy_lag,
+            critic_loss=_mean(self.critic_loss, self.updates),
+            actor_loss=_mean(self.actor_loss, self.updates),
+            mean_q=_mean(self.mean_q, self.updates),
+            episodes_per_second=self.episodes / epoch_seconds,
+            updates_per_second=self.updates / epoch_seconds,
+        )
+
+
+def _mean(total: float, count: int) -> float:
+    return total / count if count else 0.0
 
 
 def default_run_dir(config: RunConfig) -> Path:

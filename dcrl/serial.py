@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 
@@ -19,47 +18,17 @@ from dcrl import seeding
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, Episode
 from dcrl.envs import make_env, make_reward_function
-from dcrl.runs import EpochMetrics, RunFolder
+from dcrl.runs import EpochMetrics, EpochTally, RunFolder
 from dcrl.services.actor.policy import Policy
 from dcrl.services.actor.rollout import ExplorationNoise, evaluate, run_episode
 from dcrl.services.curriculum import make_goal_strategy
-from dcrl.services.learner import Learner, SamplesPerInsertLimiter, UpdateMetrics
-
-
-@dataclass
-class EpochTally:
-    """Running sums over one epoch, turned into an `EpochMetrics` row at evaluation."""
-
-    episodes: int = 0
-    successes: int = 0
-    explorations: int = 0
-    policy_lag: float = 0.0
-    updates: int = 0
-    critic_loss: float = 0.0
-    actor_loss: float = 0.0
-    mean_q: float = 0.0
-
-    def add_episode(self, episode: Episode, lag: int) -> None:
-        self.episodes += 1
-        self.successes += int(episode.success)
-        self.explorations += int(episode.exploration)
-        self.policy_lag += lag
-
-    def add_update(self, metrics: UpdateMetrics) -> None:
-        self.updates += 1
-        self.critic_loss += metrics.critic_loss
-        self.actor_loss += metrics.actor_loss
-        self.mean_q += metrics.mean_q
-
-
-def _mean(total: float, count: int) -> float:
-    return total / count if count else 0.0
+from dcrl.services.learner import Learner, SamplesPerInsertLimiter
 
 
 class SerialTrainer:
     def __init__(self, config: RunConfig, run: RunFolder | None = None) -> None:
         self.config = config.resolved()
-        self.run = run
+        self.run_folder = run
         torch.set_num_threads(self.config.torch_threads)
         task = self.config.task
         self.task = task
@@ -108,7 +77,7 @@ class SerialTrainer:
             self.learner.add_episode(episode)
             self.strategy.observe_episode(episode)
             self.limiter.insert(episode.length)
-            tally.add_episode(episode, self.snapshot.version - episode.policy_version)
+            tally.add_episode(episode.success, episode.exploration, self.snapshot.version - episode.policy_version)
             self.env_steps += episode.length
             self.episodes += 1
         self.curriculum = self.strategy.state()
@@ -119,7 +88,8 @@ class SerialTrainer:
         batch = self.config.ddpg.batch_size
         owed = self.limiter.updates_owed(batch)
         for _ in range(owed):
-            tally.add_update(self.learner.update())
+            metrics = self.learner.update()
+            tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q)
             self.limiter.sample(batch)
         if owed:
             self.snapshot = self.learner.snapshot()
@@ -133,48 +103,36 @@ class SerialTrainer:
 
     def run(self, on_epoch: Callable[[EpochMetrics], None] | None = None) -> list[EpochMetrics]:
         schedule = self.config.schedule
-        start = last_epoch_time = time.perf_counter()
+        start = time.perf_counter()
         next_eval = schedule.eval_every_env_steps
         next_checkpoint = schedule.checkpoint_every_env_steps
         tally = EpochTally()
         while self.env_steps < schedule.total_env_steps:
             self.insert(self.collect_round(), tally)
             self.train(tally)
-            if self.run is not None and self.env_steps >= next_checkpoint:
-                self.learner.save(self.run.checkpoint_path(self.env_steps))
+            if self.run_folder is not None and self.env_steps >= next_checkpoint:
+                self.learner.save(self.run_folder.checkpoint_path(self.env_steps))
                 next_checkpoint += schedule.checkpoint_every_env_steps
             if self.env_steps >= next_eval or self.env_steps >= schedule.total_env_steps:
                 next_eval += schedule.eval_every_env_steps
                 self.evaluate()
-                now = time.perf_counter()
-                metrics = self._epoch_metrics(tally, now - start, now - last_epoch_time)
-                last_epoch_time, tally = now, EpochTally()
+                metrics = tally.close(
+                    self.env_steps,
+                    self.episodes,
+                    self.learner.updates,
+                    time.perf_counter() - start,
+                    self.test_success,
+                    self.curriculum.epsilon,
+                )
+                tally = EpochTally()
                 self.history.append(metrics)
-                if self.run is not None:
-                    self.run.log_epoch(metrics)
+                if self.run_folder is not None:
+                    self.run_folder.log_epoch(metrics)
                 if on_epoch is not None:
                     on_epoch(metrics)
-        if self.run is not None:
-            self.learner.save(self.run.checkpoints / "latest.pt")
+        if self.run_folder is not None:
+            self.learner.save(self.run_folder.checkpoints / "latest.pt")
         return self.history
-
-    def _epoch_metrics(self, tally: EpochTally, wall: float, epoch_wall: float) -> EpochMetrics:
-        return EpochMetrics(
-            env_steps=self.env_steps,
-            episodes=self.episodes,
-            updates=self.learner.updates,
-            wall_seconds=round(wall, 3),
-            test_success=self.test_success,
-            train_success=_mean(tally.successes, tally.episodes),
-            epsilon=self.curriculum.epsilon,
-            exploration_fraction=_mean(tally.explorations, tally.episodes),
-            policy_lag=_mean(tally.policy_lag, tally.episodes),
-            critic_loss=_mean(tally.critic_loss, tally.updates),
-            actor_loss=_mean(tally.actor_loss, tally.updates),
-            mean_q=_mean(tally.mean_q, tally.updates),
-            episodes_per_second=tally.episodes / max(epoch_wall, 1e-9),
-            updates_per_second=tally.updates / max(epoch_wall, 1e-9),
-        )
 
     def close(self) -> None:
         for env in [*self.envs, self.eval_env]:

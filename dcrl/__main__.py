@@ -1,0 +1,5 @@
+"""`python -m dcrl` is the `dcrl` command."""
+
+from dcrl.cli import main
+
+main()

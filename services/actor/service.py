@@ -1,0 +1,274 @@
+"""`dcrl actor --n N`: N rollout processes, each playing whole episodes with the newest policy and curriculum.
+
+Each process waits for the learner's weights (asking the `latest` queryables first, so a late joiner starts at once),
+then loops: adopt the newest weights and curriculum, wait for a credit, play one episode, publish it. The credit
+window (see protocol/README.md, `credits`) pauses an actor that runs ahead of the learner's samples-per-insert ratio,
+so its episodes are never dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import signal
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dcrl import seeding
+from dcrl.config import RunConfig
+from dcrl.data import CurriculumState
+from dcrl.envs import make_env
+from dcrl.protocol import (
+    EPISODE_QOS,
+    Keys,
+    WeightTemplate,
+    decode_credits,
+    decode_curriculum,
+    decode_policy,
+    encode_episode,
+)
+from dcrl.protocol.session import SessionConfig
+from dcrl.services.learner.networks import Actor, actor_weights_to_numpy
+from dcrl.services.runtime import (
+    PARENT_PID_VARIABLE,
+    LatestSlot,
+    ServiceRuntime,
+    configure_logging,
+    install_signal_handlers,
+)
+
+from .policy import Policy
+from .rollout import ExplorationNoise, run_episode
+
+log = logging.getLogger("dcrl.actor")
+
+CREDIT_WINDOW = 2
+"""Episodes published but not yet inserted by the learner before this actor pauses (protocol README, `credits`)."""
+
+
+def actor_weight_template(config: RunConfig) -> WeightTemplate:
+    """Names and shapes of the actor network's weights: what a policy message must carry, exactly."""
+    task = config.task
+    network = Actor(
+        task.observation_dim, task.goal_dim, task.action_dim, config.ddpg.hidden_size, config.ddpg.hidden_layers
+    )
+    return {name: tuple(array.shape) for name, array in actor_weights_to_numpy(network).items()}
+
+
+class CreditWindow:
+    """How many of this actor's episodes the learner has not inserted yet, from the learner's `credits` messages."""
+
+    def __init__(self, actor_id: int, window: int) -> None:
+        self.actor_id = actor_id
+        self.window = window
+        self.published = 0
+        self._learner: str | None = None
+        self._baseline = 0  # episodes published before the current learner instance began counting
+        self._inserted = 0
+
+    def record_published(self) -> None:
+        self.published += 1
+
+    def update(self, learner_instance: str, inserted: dict[int, int]) -> None:
+        count = inserted.get(self.actor_id, 0)
+        if learner_instance != self._learner:
+            # A new (or restarted) learner counts from zero: what it has not seen of ours is not in flight to it.
+            self._learner = learner_instance
+            self._baseline = self.published - count
+        self._inserted = count
+
+    @property
+    def in_flight(self) -> int:
+        return self.published - self._baseline - self._inserted
+
+    @property
+    def open(self) -> bool:
+        return self.in_flight < self.window
+
+
+@dataclass
+class ActorCounters:
+    episodes: int = 0
+    env_steps: int = 0
+    successes: int = 0
+    waited_seconds: float = 0.0
+
+
+class ActorService:
+    def __init__(self, config: RunConfig, runtime: ServiceRuntime, actor_id: int) -> None:
+        self.config = config
+        self.runtime = runtime
+        self.keys: Keys = runtime.keys
+        self.actor_id = actor_id
+        self.task = config.task
+        self.env = make_env(self.task.env_id)
+        self.rng = seeding.actor_rng(config.seed, actor_id)
+        self.reset_seed: int | None = seeding.actor_env_seed(config.seed, actor_id)
+        self.noise = ExplorationNoise.from_config(config.actor)
+        self.template = actor_weight_template(config)
+        self.weights = LatestSlot()
+        self.curriculum_updates = LatestSlot()
+        self.credit_updates = LatestSlot()
+        self.credits = CreditWindow(actor_id, CREDIT_WINDOW)
+        self.policy: Policy | None = None
+        self.curriculum: CurriculumState | None = None
+        self.counters = ActorCounters()
+
+    def declare(self) -> None:
+        runtime, keys = self.runtime, self.keys
+        self.publisher = runtime.declare_publisher(keys.episodes(self.actor_id), EPISODE_QOS)
+        runtime.subscribe(keys.policy, self.weights.callback)
+        runtime.subscribe(keys.curriculum, self.curriculum_updates.callback)
+        runtime.subscribe(keys.credits, self.credit_updates.callback)
+
+    def ask_for_latest(self) -> None:
+        """A late joiner's one query: the newest weights and curriculum, without waiting for the next broadcast."""
+        for reply in self.runtime.query_latest(self.keys.latest_query, timeout=1.0):
+            if reply.key == self.keys.latest_policy:
+                self.weights.put(reply)
+            elif reply.key == self.keys.latest_curriculum:
+                self.curriculum_updates.put(reply)
+
+    def adopt_updates(self) -> None:
+        rejections = self.runtime.rejections
+        message = self.weights.take()
+        if message is not None:
+            snapshot = rejections.decode(lambda payload: decode_policy(payload, self.task, self.template), message)
+            if snapshot is not None and (self.policy is None or snapshot.version >= self.policy.version):
+                self.policy = Policy.from_snapshot(snapshot, self.task, self.config.ddpg)
+        message = self.curriculum_updates.take()
+        if message is not None:
+            state = rejections.decode(lambda payload: decode_curriculum(payload, self.task), message)
+            if state is not None:
+                self.curriculum = state
+        message = self.credit_updates.take()
+        if message is not None:
+            credits = rejections.decode(decode_credits, message)
+            if credits is not None:
+                self.credits.update(credits.learner_instance, credits.inserted)
+
+    def wait_for_policy(self) -> bool:
+        next_query = 0.0
+        while self.policy is None and not self.runtime.should_stop():
+            if time.monotonic() >= next_query:
+                self.ask_for_latest()
+                next_query = time.monotonic() + 1.0
+            self.adopt_updates()
+            self.runtime.publish_status(self.status())
+            time.sleep(0.02)
+        return self.policy is not None
+
+    def wait_for_credit(self) -> bool:
+        started = time.perf_counter()
+        while not self.credits.open and not self.runtime.should_stop():
+            time.sleep(0.002)
+            self.adopt_updates()
+            self.runtime.publish_status(self.status())
+        self.counters.waited_seconds += time.perf_counter() - started
+        return self.credits.open
+
+    def play_one(self) -> None:
+        assert self.policy is not None
+        episode = run_episode(
+            self.env,
+            self.policy,
+            self.rng,
+            self.noise,
+            self.curriculum,
+            actor_id=self.actor_id,
+            reset_seed=self.reset_seed,
+        )
+        self.reset_seed = None
+        self.publisher.put(encode_episode(episode))
+        self.credits.record_published()
+        self.counters.episodes += 1
+        self.counters.env_steps += episode.length
+        self.counters.successes += int(episode.success)
+
+    def status(self) -> dict[str, float]:
+        return {
+            "episodes": float(self.counters.episodes),
+            "env_steps": float(self.counters.env_steps),
+            "successes": float(self.counters.successes),
+            "policy_version": float(self.policy.version if self.policy else -1),
+            "curriculum_version": float(self.curriculum.version if self.curriculum else -1),
+            "epsilon": self.curriculum.epsilon if self.curriculum else 0.0,
+            "in_flight": float(self.credits.in_flight),
+            "waited_seconds": self.counters.waited_seconds,
+        }
+
+    def run(self) -> None:
+        self.declare()
+        if not self.wait_for_policy():
+            return
+        while not self.runtime.should_stop():
+            self.adopt_updates()
+            if not self.wait_for_credit():
+                break
+            self.play_one()
+            self.runtime.publish_status(self.status())
+        self.runtime.publish_status(self.status(), force=True)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def actor_process(config_data: dict, session: SessionConfig, run: str, actor_id: int, log_level: str) -> None:
+    """Entry point of one spawned actor process."""
+    configure_logging(log_level)
+    torch.set_num_threads(1)
+    config = RunConfig.from_dict(config_data)
+    with ServiceRuntime("actor", str(actor_id), Keys(run), session) as runtime:
+        install_signal_handlers(runtime.request_stop)
+        service = ActorService(config, runtime, actor_id)
+        try:
+            service.run()
+        finally:
+            service.close()
+
+
+def run_actor_group(
+    config: RunConfig, session: SessionConfig, run: str, count: int, first_id: int, log_level: str
+) -> int:
+    """Start `count` actor processes (spawn: a forked child of a Zenoh process hangs) and wait for all of them."""
+    context = multiprocessing.get_context("spawn")
+    launcher_pid = os.environ.get(PARENT_PID_VARIABLE)
+    os.environ[PARENT_PID_VARIABLE] = str(os.getpid())  # the children stop if this process dies
+    processes = [
+        context.Process(
+            target=actor_process,
+            args=(config.to_dict(), session, run, first_id + index, log_level),
+            name=f"dcrl-actor-{first_id + index}",
+        )
+        for index in range(count)
+    ]
+    for process in processes:
+        process.start()
+
+    def forward(signum: int, _frame: object) -> None:
+        for process in processes:
+            if process.is_alive() and process.pid is not None:
+                os.kill(process.pid, signum)
+
+    signal.signal(signal.SIGINT, forward)
+    signal.signal(signal.SIGTERM, forward)
+    while any(process.is_alive() for process in processes):
+        time.sleep(0.5)
+        if launcher_pid is not None and os.getppid() != int(launcher_pid):
+            log.error("the launching process is gone: stopping the actors")
+            forward(signal.SIGTERM, None)
+    for process in processes:
+        process.join()
+    failures = [p.name for p in processes if p.exitcode not in (0, -signal.SIGTERM, -signal.SIGINT)]
+    if failures:
+        log.error("actor processes failed: %s", ", ".join(failures))
+    return 1 if failures else 0
+
+
+def random_actor_id() -> int:
+    """An actor id for replicas started without --first-id (compose's scaled actors): unlikely to collide."""
+    return int(np.random.default_rng().integers(1_000_000, 2**31))

@@ -1,0 +1,87 @@
+"""`dcrl curriculum`: the GoalStrategy behind Zenoh.
+
+It feeds every valid episode and test result to the strategy, and publishes the strategy's state whenever it changes
+(a refit, or a new epsilon after a test result), keeping the newest for late joiners' queries.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from dcrl.config import RunConfig
+from dcrl.data import CurriculumState
+from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_test_result, encode_curriculum
+from dcrl.services.runtime import Inbox, ServiceRuntime
+
+from .strategy import GoalStrategy, make_goal_strategy
+
+log = logging.getLogger("dcrl.curriculum")
+
+
+class CurriculumService:
+    def __init__(self, config: RunConfig, runtime: ServiceRuntime, strategy: GoalStrategy | None = None) -> None:
+        self.config = config
+        self.runtime = runtime
+        self.task = config.task
+        self.strategy = strategy or make_goal_strategy(config)
+        # Episodes are small and cheap to take in; the actors' credit window bounds how many can be in flight.
+        self.episodes = Inbox("curriculum episodes", capacity=8192)
+        self.test_results = Inbox("curriculum test results", capacity=256)
+        self.episodes_seen = 0
+        self.published: CurriculumState | None = None
+        self.payload: bytes | None = None
+
+    def declare(self) -> None:
+        keys = self.runtime.keys
+        self.publisher = self.runtime.declare_publisher(keys.curriculum, CURRICULUM_QOS)
+        self.runtime.subscribe(keys.all_episodes, self.episodes.callback)
+        self.runtime.subscribe(keys.test_results, self.test_results.callback)
+        self.runtime.serve_latest(keys.latest_curriculum, lambda: self.payload)
+        self.publish_if_changed()
+
+    def step(self, wait: float) -> None:
+        """Take in what arrived (waiting up to `wait` s for an episode), then publish a changed state."""
+        message = self.episodes.get(timeout=wait)
+        while message is not None:
+            episode = self.runtime.rejections.decode(lambda payload: decode_episode(payload, self.task), message)
+            if episode is not None:
+                self.strategy.observe_episode(episode)
+                self.episodes_seen += 1
+            message = self.episodes.get_nowait()
+        message = self.test_results.get_nowait()
+        while message is not None:
+            result = self.runtime.rejections.decode(decode_test_result, message)
+            if result is not None:
+                self.strategy.observe_test_success(result.success_rate)
+                log.info("test success %.2f at %d env steps", result.success_rate, result.env_steps)
+            message = self.test_results.get_nowait()
+        self.publish_if_changed()
+
+    def publish_if_changed(self) -> None:
+        state = self.strategy.state()
+        old = self.published
+        if old is not None and (old.version, old.epsilon) == (state.version, state.epsilon):
+            return
+        self.published = state
+        self.payload = encode_curriculum(state)
+        self.publisher.put(self.payload)
+
+    def status(self) -> dict[str, float]:
+        state = self.published
+        return {
+            "episodes": float(self.episodes_seen),
+            "curriculum_version": float(state.version if state else 0),
+            "epsilon": state.epsilon if state else 0.0,
+            "test_success": state.test_success if state else 0.0,
+            "exploration_goals": float(len(state.exploration_goals) if state else 0),
+            "overflowed": float(self.episodes.overflowed + self.test_results.overflowed),
+        }
+
+
+def run_curriculum(config: RunConfig, runtime: ServiceRuntime) -> None:
+    service = CurriculumService(config, runtime)
+    service.declare()
+    while not runtime.should_stop():
+        service.step(wait=0.05)
+        runtime.publish_status(service.status())
+    runtime.publish_status(service.status(), force=True)

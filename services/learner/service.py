@@ -1,0 +1,246 @@
+"""`dcrl learner`: the Learner behind Zenoh.
+
+It takes episodes from every actor, inserts them only as fast as the samples-per-insert limiter allows (an episode
+that must wait stays in the bounded inbox, and the actors' credit windows pause them, so nothing is dropped and the
+ratio never drifts), trains, broadcasts weights every `broadcast_every_updates` updates, evaluates the deterministic
+policy after every epoch of env steps, and writes the run folder (metrics, TensorBoard, checkpoints).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+
+import torch
+
+from dcrl.config import RunConfig
+from dcrl.data import CurriculumState, Episode, PolicySnapshot, TestResult
+from dcrl.envs import make_env, make_reward_function
+from dcrl.protocol import (
+    CURRICULUM_QOS,
+    POLICY_QOS,
+    TEST_RESULT_QOS,
+    Credits,
+    Keys,
+    decode_curriculum,
+    decode_episode,
+    encode_credits,
+    encode_policy,
+    encode_test_result,
+)
+from dcrl.runs import EpochMetrics, EpochTally, RunFolder
+from dcrl.seeding import evaluation_env_seed, evaluation_rng
+from dcrl.services.actor.policy import Policy
+from dcrl.services.actor.rollout import evaluate
+from dcrl.services.runtime import Inbox, LatestSlot, Received, ServiceRuntime
+
+from .learner import Learner
+from .rate_limiter import SamplesPerInsertLimiter
+
+log = logging.getLogger("dcrl.learner")
+
+CREDIT_WINDOW = 2
+"""Episodes an actor may have published but not yet inserted; the actors pause beyond it (see protocol README)."""
+
+
+def rate_limit_window(config: RunConfig) -> float:
+    """The limiter's error buffer: the narrowest window that fits one episode's inserts and one batch's samples.
+
+    Narrower windows make inserts and samples block each other (see rate_limiter.py); wider ones let the ratio drift
+    further within a run, so the run keeps samples/insert within this many samples of the configured ratio.
+    """
+    ratio = config.schedule.samples_per_insert
+    return max(ratio, (config.ddpg.batch_size + config.task.max_episode_steps * ratio) / 2)
+
+
+class LearnerService:
+    def __init__(self, config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None) -> None:
+        self.config = config
+        self.runtime = runtime
+        self.run_folder = run
+        self.keys: Keys = runtime.keys
+        self.task = config.task
+        self.learner = Learner(config, make_reward_function(self.task.env_id))
+        self.limiter = SamplesPerInsertLimiter(
+            config.schedule.samples_per_insert, config.schedule.min_replay_transitions, rate_limit_window(config)
+        )
+        self.episodes = Inbox("learner episodes", capacity=4096)
+        self.curriculum_updates = LatestSlot()
+        self.pending: collections.deque[Episode] = collections.deque()
+        self.inserted: dict[int, int] = collections.defaultdict(int)
+        self.env_steps = 0
+        self.episodes_inserted = 0
+        self.curriculum: CurriculumState | None = None
+        self.eval_env = make_env(self.task.env_id)
+        self.eval_env.reset(seed=evaluation_env_seed(config.seed))
+        self.eval_rng = evaluation_rng(config.seed)
+        self.test_success = 0.0
+        self.tally = EpochTally()
+        self.last_eval_steps = -1
+        self.started = time.perf_counter()
+        self._credits_sent = 0.0
+
+    # --- wiring ----------------------------------------------------------------------------------------------------
+
+    def declare(self) -> None:
+        runtime, keys = self.runtime, self.keys
+        self.policy_publisher = runtime.declare_publisher(keys.policy, POLICY_QOS)
+        self.credits_publisher = runtime.declare_publisher(keys.credits, CURRICULUM_QOS)
+        self.test_publisher = runtime.declare_publisher(keys.test_results, TEST_RESULT_QOS)
+        runtime.subscribe(keys.all_episodes, self.episodes.callback)
+        runtime.subscribe(keys.curriculum, self.curriculum_updates.callback)
+        self.snapshot_payload: bytes | None = None
+        runtime.serve_latest(keys.latest_policy, lambda: self.snapshot_payload)
+        for reply in runtime.query_latest(keys.latest_curriculum, timeout=1.0):
+            self.curriculum_updates.put(reply)
+        self.broadcast(self.learner.snapshot())
+
+    def broadcast(self, snapshot: PolicySnapshot) -> None:
+        self.snapshot = snapshot
+        self.snapshot_payload = encode_policy(snapshot)
+        self.policy_publisher.put(self.snapshot_payload)
+
+    # --- one pass of the loop --------------------------------------------------------------------------------------
+
+    def receive(self, wait: float) -> None:
+        """Move arrived episodes into the pending queue, validated; block up to `wait` s when there is nothing to do."""
+        message = self.episodes.get(timeout=wait) if wait > 0 else self.episodes.get_nowait()
+        while message is not None:
+            self._accept(message)
+            message = self.episodes.get_nowait()
+        update = self.curriculum_updates.take()
+        if update is not None:
+            state = self.runtime.rejections.decode(lambda payload: decode_curriculum(payload, self.task), update)
+            if state is not None:
+                self.curriculum = state
+                self.learner.set_augmentation_goals(state.augmentation_goals)
+
+    def _accept(self, message: Received) -> None:
+        try:
+            actor_id = self.keys.actor_id_of(message.key)
+        except ValueError as error:
+            self.runtime.rejections.by_reason[type(error).__name__] += 1
+            return
+        episode = self.runtime.rejections.decode(lambda payload: decode_episode(payload, self.task), message)
+        if episode is None:
+            return
+        if episode.actor_id != actor_id or episode.length != self.task.max_episode_steps:
+            self.runtime.rejections.by_reason["EpisodeKeyMismatch"] += 1
+            log.warning("episode on %s claims actor %d and %d steps", message.key, episode.actor_id, episode.length)
+            return
+        self.pending.append(episode)
+
+    def insert_allowed(self) -> bool:
+        """Insert pending episodes while the limiter allows; True if any was inserted."""
+        inserted_any = False
+        while self.pending and self.limiter.can_insert(self.task.max_episode_steps):
+            episode = self.pending.popleft()
+            self.learner.add_episode(episode)
+            self.limiter.insert(episode.length)
+            self.inserted[episode.actor_id] += 1
+            self.tally.add_episode(episode.success, episode.exploration, self.snapshot.version - episode.policy_version)
+            self.env_steps += episode.length
+            self.episodes_inserted += 1
+            inserted_any = True
+        if inserted_any or time.monotonic() - self._credits_sent > 1.0:
+            self.send_credits()
+        return inserted_any
+
+    def send_credits(self) -> None:
+        self._credits_sent = time.monotonic()
+        self.credits_publisher.put(encode_credits(Credits(self.runtime.instance, dict(self.inserted))))
+
+    def train_allowed(self, max_updates: int) -> int:
+        """Up to max_updates updates while the limiter allows; returns how many were done."""
+        batch = self.config.ddpg.batch_size
+        done = 0
+        while done < max_updates and self.limiter.can_sample(batch):
+            metrics = self.learner.update()
+            self.tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q)
+            self.limiter.sample(batch)
+            done += 1
+            if self.learner.updates % self.config.schedule.broadcast_every_updates == 0:
+                self.broadcast(self.learner.snapshot())
+        return done
+
+    def evaluate(self) -> EpochMetrics:
+        policy = Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg)
+        episodes = self.config.schedule.eval_episodes
+        self.test_success = evaluate(self.eval_env, policy, episodes, self.eval_rng)
+        self.test_publisher.put(
+            encode_test_result(TestResult(self.env_steps, self.test_success, episodes, self.snapshot.version))
+        )
+        metrics = self.tally.close(
+            self.env_steps,
+            self.episodes_inserted,
+            self.learner.updates,
+            time.perf_counter() - self.started,
+            self.test_success,
+            self.curriculum.epsilon if self.curriculum is not None else 0.0,
+        )
+        self.last_eval_steps = self.env_steps
+        self.tally = EpochTally()
+        if self.run_folder is not None:
+            self.run_folder.log_epoch(metrics)
+        log.info("epoch at %d env steps: test success %.2f", self.env_steps, self.test_success)
+        return metrics
+
+    def status(self) -> dict[str, float]:
+        return {
+            "env_steps": float(self.env_steps),
+            "episodes": float(self.episodes_inserted),
+            "updates": float(self.learner.updates),
+            "samples_per_insert": self.limiter.samples / max(self.limiter.inserts, 1),
+            "policy_version": float(self.snapshot.version),
+            "policy_lag": self.tally.mean_policy_lag,
+            "test_success": self.test_success,
+            "epsilon": self.curriculum.epsilon if self.curriculum is not None else 0.0,
+            "pending_episodes": float(len(self.pending) + len(self.episodes)),
+            "overflowed": float(self.episodes.overflowed),
+            "total_env_steps": float(self.config.schedule.total_env_steps),
+        }
+
+    # --- the loop --------------------------------------------------------------------------------------------------
+
+    def run_until_done(self) -> None:
+        schedule = self.config.schedule
+        next_eval = schedule.eval_every_env_steps
+        next_checkpoint = schedule.checkpoint_every_env_steps
+        while not self.runtime.should_stop() and self.env_steps < schedule.total_env_steps:
+            inserted = self.insert_allowed()
+            trained = self.train_allowed(max_updates=8)
+            if not inserted and not trained:
+                self.receive(wait=0.02)  # nothing to do: the actors are behind; wait for an episode
+            else:
+                self.receive(wait=0.0)
+            if self.env_steps >= next_eval:
+                next_eval += schedule.eval_every_env_steps
+                self.evaluate()
+            if self.run_folder is not None and self.env_steps >= next_checkpoint:
+                next_checkpoint += schedule.checkpoint_every_env_steps
+                self.learner.save(self.run_folder.checkpoint_path(self.env_steps), include_replay=False)
+            self.runtime.publish_status(self.status())
+        if self.env_steps >= schedule.total_env_steps:
+            # The last epoch: train out what the final inserts are owed, then evaluate, unless that just happened.
+            self.train_allowed(max_updates=self.limiter.updates_owed(self.config.ddpg.batch_size))
+            self.broadcast(self.learner.snapshot())
+            if self.last_eval_steps != self.env_steps:
+                self.evaluate()
+            self.runtime.publish_status(self.status(), force=True)
+            self.runtime.publish_stop(f"total_env_steps {schedule.total_env_steps} reached")
+        if self.run_folder is not None:
+            self.learner.save(self.run_folder.checkpoints / "latest.pt", include_replay=False)
+
+    def close(self) -> None:
+        self.eval_env.close()
+
+
+def run_learner(config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None) -> None:
+    torch.set_num_threads(config.torch_threads)
+    service = LearnerService(config, runtime, run)
+    try:
+        service.declare()
+        service.run_until_done()
+    finally:
+        service.close()

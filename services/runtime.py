@@ -1,0 +1,270 @@
+"""What every dcrl service process shares at its Zenoh edge: inboxes, rejection counting, presence, status, stop.
+
+Zenoh runs subscriber callbacks on its own threads; a callback that blocks stalls every key of the session
+(shared/notes/zenoh.md). So callbacks here only copy the payload into a bounded queue or a latest-value slot and
+return; decoding, validation and all work happen on the service's own thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import zenoh
+
+from dcrl.protocol import Keys, ProtocolError, Status, Stop, decode_stop, encode_status, encode_stop
+from dcrl.protocol.session import STATUS_QOS, STOP_QOS, PublisherQoS, SessionConfig, open_session
+
+log = logging.getLogger("dcrl")
+
+PARENT_PID_VARIABLE = "DCRL_PARENT_PID"
+"""Set by a launcher for its children: a child whose parent is gone stops (no orphans after a SIGKILL)."""
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Received:
+    key: str
+    payload: bytes
+
+
+class Inbox:
+    """A bounded queue that a Zenoh callback fills without ever blocking.
+
+    The flow control of the run keeps producers within the capacity; should a queue still be full, the message is
+    counted in `overflowed` and logged, never lost without a trace.
+    """
+
+    def __init__(self, name: str, capacity: int) -> None:
+        self.name = name
+        self._queue: queue.Queue[Received] = queue.Queue(maxsize=capacity)
+        self.overflowed = 0
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        try:
+            self._queue.put_nowait(Received(str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            self.overflowed += 1
+            if self.overflowed == 1 or self.overflowed % 100 == 0:
+                log.error("%s inbox full (%d messages overflowed so far)", self.name, self.overflowed)
+
+    def get(self, timeout: float) -> Received | None:
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> Received | None:
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+    def __len__(self) -> int:
+        return self._queue.qsize()
+
+
+class LatestSlot:
+    """Keeps only the newest payload of a key: weights and curriculum states supersede each other."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._value: Received | None = None
+        self.received = 0
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        self.put(Received(str(sample.key_expr), sample.payload.to_bytes()))
+
+    def put(self, value: Received) -> None:
+        with self._lock:
+            self._value = value
+            self.received += 1
+
+    def take(self) -> Received | None:
+        with self._lock:
+            value, self._value = self._value, None
+        return value
+
+
+class Rejections:
+    """Counts and logs malformed messages by key; a rejected message never reaches a buffer or crashes a loop."""
+
+    def __init__(self, service: str) -> None:
+        self.service = service
+        self.by_reason: Counter[str] = Counter()
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_reason.values())
+
+    def decode(self, decoder: Callable[[bytes], T], message: Received) -> T | None:
+        try:
+            return decoder(message.payload)
+        except ProtocolError as error:
+            reason = type(error).__name__
+            self.by_reason[reason] += 1
+            if self.by_reason[reason] <= 5 or self.by_reason[reason] % 100 == 0:
+                log.warning("%s rejected a message on %s (%s): %s", self.service, message.key, reason, error)
+            return None
+
+
+def publisher(session: zenoh.Session, key: str, qos: PublisherQoS) -> zenoh.Publisher:
+    return session.declare_publisher(
+        key,
+        congestion_control=qos.congestion_control,
+        priority=qos.priority,
+        reliability=qos.reliability,
+        express=qos.express,
+    )
+
+
+class ServiceRuntime:
+    """One service instance on the network: its session, presence token, status reports and stop signal.
+
+    Use as a context manager; leaving it undeclares everything and closes the session, so no port stays bound.
+    """
+
+    def __init__(
+        self,
+        service: str,
+        instance: str,
+        keys: Keys,
+        session_config: SessionConfig,
+        status_interval: float = 1.0,
+    ) -> None:
+        self.service = service
+        self.instance = instance
+        self.keys = keys
+        self.session_config = session_config
+        self.status_interval = status_interval
+        self.stop_requested = threading.Event()
+        self.stop_reason = ""
+        self.rejections = Rejections(f"{service}/{instance}")
+        self._last_status = 0.0
+        self._entities: list[Any] = []
+        self.session: zenoh.Session | None = None
+
+    def __enter__(self) -> ServiceRuntime:
+        self.session = open_session(self.session_config)
+        session = self.session
+        self._entities.append(session.liveliness().declare_token(self.keys.presence(self.service, self.instance)))
+        self._status_publisher = self.declare_publisher(self.keys.status(self.service, self.instance), STATUS_QOS)
+        self._stops = LatestSlot()
+        self.subscribe(self.keys.stop, self._stops.callback)
+        self._watch_parent()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for entity in reversed(self._entities):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as error:
+                log.debug("undeclare failed: %s", error)
+        self._entities.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    # --- declarations ----------------------------------------------------------------------------------------------
+
+    def declare_publisher(self, key: str, qos: PublisherQoS) -> zenoh.Publisher:
+        assert self.session is not None
+        pub = publisher(self.session, key, qos)
+        self._entities.append(pub)
+        return pub
+
+    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        assert self.session is not None
+        self._entities.append(self.session.declare_subscriber(key, callback))
+
+    def serve_latest(self, key: str, latest: Callable[[], bytes | None]) -> None:
+        """A queryable that answers a late joiner with the newest encoded value (none yet: no reply)."""
+        assert self.session is not None
+
+        def reply(query: zenoh.Query) -> None:
+            payload = latest()
+            if payload is not None:
+                query.reply(key, payload)
+
+        self._entities.append(self.session.declare_queryable(key, reply, complete=True))
+
+    def query_latest(self, selector: str, timeout: float = 2.0) -> list[Received]:
+        assert self.session is not None
+        replies = []
+        for reply in self.session.get(selector, timeout=timeout):
+            if reply.ok is not None:
+                replies.append(Received(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        return replies
+
+    # --- stop and status -------------------------------------------------------------------------------------------
+
+    def should_stop(self) -> bool:
+        message = self._stops.take()
+        if message is not None:
+            stop = self.rejections.decode(decode_stop, message)
+            if stop is not None:
+                self.request_stop(f"stop message: {stop.reason}")
+        return self.stop_requested.is_set()
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop_requested.is_set():
+            self.stop_reason = reason
+            log.info("%s/%s stopping: %s", self.service, self.instance, reason)
+            self.stop_requested.set()
+
+    def publish_stop(self, reason: str) -> None:
+        assert self.session is not None
+        self.session.put(
+            self.keys.stop,
+            encode_stop(Stop(reason)),
+            congestion_control=STOP_QOS.congestion_control,
+            priority=STOP_QOS.priority,
+            express=STOP_QOS.express,
+        )
+
+    def publish_status(self, counters: dict[str, float], force: bool = False) -> None:
+        now = time.time()
+        if not force and now - self._last_status < self.status_interval:
+            return
+        self._last_status = now
+        counters = {**counters, "rejected": float(self.rejections.total)}
+        self._status_publisher.put(encode_status(Status(self.service, self.instance, now, counters)))
+
+    def _watch_parent(self) -> None:
+        parent = os.environ.get(PARENT_PID_VARIABLE)
+        if not parent:
+            return
+        parent_pid = int(parent)
+
+        def watch() -> None:
+            while not self.stop_requested.wait(0.5):
+                if os.getppid() != parent_pid:
+                    self.request_stop("the launching process is gone")
+
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def configure_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
+    )
+
+
+def install_signal_handlers(stop: Callable[[str], None]) -> None:
+    """SIGINT and SIGTERM ask for a clean stop instead of killing the process mid-write."""
+
+    def handler(signum: int, _frame: object) -> None:
+        stop(f"signal {signal.Signals(signum).name}")
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
