@@ -1,0 +1,218 @@
+"""The distributed system: curriculum, learner and 2 actors as real processes over loopback Zenoh.
+
+Once peer to peer (the embedded default's rendezvous) and once through `dcrl router`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl import data
+from dcrl.protocol import decode_episode, decode_test_result, encode_test_result
+from dcrl.runs import read_metrics
+
+from .harness import Monitor, Services, port_is_bound
+
+ALPHA = 0.5
+
+
+def fast_config() -> RunConfig:
+    """FetchReach with a low samples-per-insert ratio, frequent broadcasts and refits: everything happens in seconds."""
+    return RunConfig(
+        env_id="FetchReach-v4",
+        seed=3,
+        curriculum=CurriculumConfig(alpha=ALPHA, refit_every_episodes=2),
+        schedule=ScheduleConfig(
+            total_env_steps=1_000_000,
+            samples_per_insert=8.0,
+            eval_every_env_steps=2000,
+            eval_episodes=3,
+            broadcast_every_updates=10,
+        ),
+    )
+
+
+def start(tmp_path_factory, router: bool):
+    services = Services(fast_config(), tmp_path_factory.mktemp("router" if router else "peer"), router=router)
+    services.start(actors=2)
+    monitor = Monitor(services, watch=(services.keys.all_episodes, services.keys.test_results))
+    return services, monitor
+
+
+@pytest.fixture(scope="module")
+def peer(tmp_path_factory):
+    services, monitor = start(tmp_path_factory, router=False)
+    yield services, monitor
+    monitor.close()
+    services.stop()
+
+
+def test_episodes_reach_learner_and_curriculum(peer):
+    services, monitor = peer
+    monitor.wait_for(
+        "episodes at the learner", lambda: (monitor.counter("learner", "episodes") or 0) >= 4, 90, services
+    )
+    monitor.wait_for("episodes at the curriculum", lambda: (monitor.counter("curriculum", "episodes") or 0) >= 4, 30)
+    for actor_id in ("0", "1"):
+        monitor.wait_for(
+            f"episodes from actor {actor_id}",
+            lambda actor_id=actor_id: (monitor.counter("actor", "episodes", actor_id) or 0) >= 1,
+            30,
+        )
+
+
+def test_new_weights_reach_the_actors_and_their_episodes_carry_the_version(peer):
+    services, monitor = peer
+    monitor.wait_for("actors on a newer policy", lambda: (monitor.counter("actor", "policy_version") or 0) >= 3, 60)
+    task = services.config.task
+    versions = []
+    inbox = monitor.samples[services.keys.all_episodes]
+    while not inbox.empty():
+        versions.append(decode_episode(inbox.get()[1], task).policy_version)
+    monitor.wait_for("more episodes", lambda: not inbox.empty(), 30)
+    while not inbox.empty():
+        versions.append(decode_episode(inbox.get()[1], task).policy_version)
+    assert versions[0] >= 1 and max(versions) >= 3, versions
+
+
+def test_curriculum_reaches_the_actors_and_the_learner(peer):
+    services, monitor = peer
+    monitor.wait_for("a fitted curriculum", lambda: (monitor.counter("curriculum", "exploration_goals") or 0) > 0, 60)
+    version = monitor.counter("curriculum", "curriculum_version")
+    monitor.wait_for(
+        "the curriculum at both actors", lambda: (monitor.counter("actor", "curriculum_version") or -1) >= version, 30
+    )
+    epsilon = monitor.counter("curriculum", "epsilon")
+    assert monitor.counter("actor", "epsilon") == pytest.approx(epsilon, abs=0.2)  # may lag one test result
+    monitor.wait_for("epsilon at the learner", lambda: monitor.counter("learner", "epsilon") is not None, 10)
+
+
+def test_test_success_reaches_the_curriculum_and_moves_epsilon(peer):
+    services, monitor = peer
+    inbox = monitor.samples[services.keys.test_results]
+    first = decode_test_result(
+        monitor.wait_for("a test result", lambda: None if inbox.empty() else inbox.get(), 120)[1]
+    )
+    assert 0.0 <= first.success_rate <= 1.0 and first.episodes == 3
+
+    def epsilon_follows(rate: float) -> bool:
+        return monitor.counter("curriculum", "test_success") == pytest.approx(rate) and monitor.counter(
+            "curriculum", "epsilon"
+        ) == pytest.approx(ALPHA * math.exp(-2 * rate))
+
+    # Either the learner's own result or a newer one: a result must move epsilon as the formula says.
+    latest = first
+    while not inbox.empty():
+        latest = decode_test_result(inbox.get()[1])
+    monitor.wait_for("epsilon from the learner's test result", lambda: epsilon_follows(latest.success_rate), 30)
+    # A result of 0.5 moves epsilon to alpha * e^-1, whatever the learner measured before. The learner's next own
+    # result may land in between and move it again; then try once more.
+    for _attempt in range(3):
+        monitor.session.put(services.keys.test_results, encode_test_result(data.TestResult(10, 0.5, 10, 1)))
+        try:
+            monitor.wait_for("epsilon = alpha * exp(-1)", lambda: epsilon_follows(0.5), 5)
+            break
+        except AssertionError:
+            assert not inbox.empty(), "epsilon did not follow the injected result and the learner sent none"
+            while not inbox.empty():
+                inbox.get()
+    else:
+        pytest.fail("epsilon never followed a test result of 0.5")
+
+
+MALFORMED = {
+    "random bytes": bytes(np.random.default_rng(0).integers(0, 256, 300, dtype=np.uint8)),
+    "wrong version": msgpack.packb({"schema_version": 99, "kind": "episode"}),
+    "truncated": msgpack.packb({"schema_version": 1, "kind": "stop", "reason": "x" * 50})[:20],
+    "not a map": msgpack.packb([1, 2, 3]),
+}
+
+
+def test_malformed_messages_are_rejected_and_counted_while_services_keep_working(peer):
+    services, monitor = peer
+    keys = services.keys
+    before = {svc: monitor.counter(svc, "rejected") or 0 for svc in ("learner", "curriculum", "actor")}
+    steps_before = monitor.counter("learner", "env_steps")
+    nan_result = msgpack.packb(
+        {
+            "schema_version": 1,
+            "kind": "test_result",
+            "env_steps": 5,
+            "success_rate": float("nan"),
+            "episodes": 1,
+            "policy_version": 0,
+        }  # fmt: skip
+    )
+    for payload in [*MALFORMED.values(), nan_result]:
+        for key in (keys.episodes(0), keys.policy, keys.curriculum, keys.test_results, keys.credits, keys.stop):
+            monitor.session.put(key, payload)
+    monitor.session.put(f"{keys.root}/episodes/not-an-actor", MALFORMED["random bytes"])
+    # Episodes and test results are queued, so each malformed one is read and rejected: 5 payloads on episodes/0,
+    # one on a key that names no actor, 5 on test_results. Weights, curriculum, credits and stop keep only the
+    # newest message (a newer one supersedes an older one unread), so of those at least the last one is rejected.
+    expected = {"learner": 5 + 1 + 1, "curriculum": 5 + 1 + 5 + 1, "actor": 1}
+    for service in ("learner", "curriculum", "actor"):
+        monitor.wait_for(
+            f"{service} counting rejections",
+            lambda service=service: (monitor.counter(service, "rejected") or 0) >= before[service] + expected[service],
+            20,
+        )
+    # A malformed stop is no stop, and a NaN success rate never reaches epsilon: everyone is still at work.
+    monitor.wait_for("training to go on", lambda: monitor.counter("learner", "env_steps") > steps_before + 200, 60)
+    assert all(process.poll() is None for process in services.processes.values()), services.logs()
+    assert math.isfinite(monitor.counter("curriculum", "epsilon"))
+
+
+def test_on_stop_every_process_exits_and_no_port_stays_bound(peer):
+    services, monitor = peer
+    monitor.close()
+    codes = services.stop()
+    assert codes == {"curriculum": 0, "learner": 0, "actors": 0}, services.logs()
+    assert not port_is_bound(services.port)
+    rows = read_metrics(services.folder)
+    assert rows and rows[-1]["env_steps"] >= 2000
+
+
+def test_through_a_router(tmp_path_factory):
+    services, monitor = start(tmp_path_factory, router=True)
+    try:
+        monitor.wait_for(
+            "episodes at the learner", lambda: (monitor.counter("learner", "episodes") or 0) >= 4, 90, services
+        )
+        monitor.wait_for(
+            "episodes at the curriculum", lambda: (monitor.counter("curriculum", "episodes") or 0) >= 4, 30
+        )
+        monitor.wait_for(
+            "new weights at the actors", lambda: (monitor.counter("actor", "policy_version") or 0) >= 2, 60
+        )
+        monitor.wait_for(
+            "curriculum at the actors", lambda: (monitor.counter("actor", "curriculum_version") or -1) >= 1, 60
+        )
+    finally:
+        monitor.close()
+        codes = services.stop()
+    assert codes == {"curriculum": 0, "learner": 0, "actors": 0, "router": 0}, services.logs()
+    assert not port_is_bound(services.port)
+
+
+def test_stop_message_from_the_learner_ends_the_run_at_the_budget(tmp_path_factory):
+    config = dataclasses.replace(
+        fast_config(),
+        schedule=dataclasses.replace(fast_config().schedule, total_env_steps=600, eval_every_env_steps=300),
+    )
+    services = Services(config, tmp_path_factory.mktemp("budget"))
+    services.start(actors=2)
+    try:
+        for name in ("learner", "curriculum", "actors"):
+            assert services.processes[name].wait(timeout=120) == 0, services.logs()
+    finally:
+        services.stop()
+    rows = read_metrics(services.folder)
+    assert [row["env_steps"] for row in rows] == [300, 600]
+    assert not port_is_bound(services.port)
