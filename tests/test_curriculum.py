@@ -5,6 +5,13 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from dcrl.config import CurriculumConfig, Ranking, RunConfig, Strategy
+from dcrl.data import Episode
+from dcrl.envs import task_spec
 from dcrl.services.curriculum import (
     DensityCurriculum,
     GoalBuffer,
@@ -22,13 +29,6 @@ from dcrl.services.curriculum import (
     sample_achieved_goals,
     top_exploration_goals,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from hypothesis.extra.numpy import arrays
-
-from dcrl.config import CurriculumConfig, Ranking, RunConfig, Strategy
-from dcrl.data import Episode
-from dcrl.envs import task_spec
 
 PUSH = task_spec("FetchPush-v4")
 TABLE_CENTRE = np.array([1.34, 0.75, 0.42489222])

@@ -12,8 +12,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
 from dcrl import data
+from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
 from dcrl.protocol import decode_episode, decode_test_result, encode_test_result
 from dcrl.runs import read_metrics
 
