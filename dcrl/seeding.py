@@ -13,6 +13,16 @@ def _child(seed: int, *stream: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(entropy=seed, spawn_key=stream)
 
 
+def learner_rng(seed: int) -> np.random.Generator:
+    """Replay sampling and relabeling of the learner."""
+    return np.random.default_rng(_child(seed, _LEARNER))
+
+
+def curriculum_rng(seed: int) -> np.random.Generator:
+    """Goal sampling and augmentation of the curriculum."""
+    return np.random.default_rng(_child(seed, _CURRICULUM))
+
+
 def actor_rng(seed: int, actor_id: int) -> np.random.Generator:
     """Action noise and goal choice of one actor."""
     return np.random.default_rng(_child(seed, _ACTOR, actor_id))

@@ -10,6 +10,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from dcrl import seeding
 from dcrl.config import CurriculumConfig, RunConfig, Strategy
 from dcrl.data import CurriculumState, Episode
 from dcrl.envs import TaskSpec
@@ -75,7 +76,7 @@ class DensityCurriculum:
         self.alpha = alpha
         self.achieved_goals_per_episode = achieved_goals_per_episode
         self.min_goals_to_fit = min_goals_to_fit
-        self.rng = np.random.default_rng(seed)
+        self.rng = seeding.curriculum_rng(seed)
         self.achieved_goal_buffer = GoalBuffer(config.achieved_buffer_size, task.goal_dim)
         self.desired_goal_buffer = GoalBuffer(config.desired_buffer_size, task.goal_dim)
         # Goals closer than the success threshold delta are the same goal for the reward (Eq. 1), so no dimension
