@@ -92,9 +92,7 @@ def train(
     strategy: Annotated[Strategy | None, typer.Option(help="dcrl: the paper's curriculum; her: none.")] = None,
     ranking: Annotated[Ranking | None, typer.Option(help="entropy (Ours_E, Eq. 6) or density (Ours_D, Eq. 5).")] = None,
     alpha: Annotated[float | None, typer.Option(help="Explore ratio in (0, 1); default 0.2 Slide, 0.5 others.")] = None,
-    n_actors: Annotated[
-        int | None, typer.Option("--n-actors", help="Rollout actors.")
-    ] = None,
+    n_actors: Annotated[int | None, typer.Option("--n-actors", help="Rollout actors.")] = None,
     goal_exploration: Annotated[bool | None, typer.Option(help="Ablation GE: exploration goals.")] = None,
     goal_augmentation: Annotated[bool | None, typer.Option(help="Ablation GA: B_aug.")] = None,
     transition_augmentation: Annotated[bool | None, typer.Option(help="Ablation TA: augmented transitions.")] = None,
@@ -102,9 +100,7 @@ def train(
     eval_episodes: Annotated[int | None, typer.Option("--eval-episodes", help="Test episodes per epoch.")] = None,
     samples_per_insert: Annotated[float | None, typer.Option(help="Replay samples per inserted transition.")] = None,
     batch_size: Annotated[int | None, typer.Option(help="Replay transitions per update.")] = None,
-    run_dir: Annotated[
-        Path | None, typer.Option(help="Run folder; default under runs/.")
-    ] = None,
+    run_dir: Annotated[Path | None, typer.Option(help="Run folder; default under runs/.")] = None,
     serial: Annotated[bool, typer.Option("--serial", help="All components in one process, no Zenoh.")] = False,
 ) -> None:
     """Train on this machine: curriculum, learner and actors, with live progress and a run folder."""

@@ -1,0 +1,201 @@
+"""DDPG for goal-conditioned tasks, with the details of openai/baselines HER.
+
+- Critic target r + gamma * Q'(s', pi'(s'), g), clipped to [-1 / (1 - gamma), 0]: rewards are 0 or -1, so no return
+  lies outside that range, and clipping keeps early bootstrapping from running away.
+- Actor loss -Q(s, pi(s), g) + action_l2 * mean((pi(s) / max_action)^2).
+- Both losses come from the same parameters (the actor's from the critic before this step's critic update), as
+  baselines computes both gradients in one pass and then applies them.
+- Target networks: target <- polyak * target + (1 - polyak) * online, applied once every `target_update_interval`
+  updates. We chose baselines' timing, once per cycle of n_batches = 40 updates, because polyak = 0.95 was tuned for
+  it: applied after every update, the targets would keep only 0.95^40 ~ 0.13 of themselves per cycle instead of
+  0.95. `target_update_interval=1` is the per-update (Lillicrap et al.) variant, a one-argument switch.
+- Observation and goal normalizers are part of the model: they are updated from the new episodes (see
+  `update_normalizers`), saved with it and published with the actor's weights.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from dcrl.config import DDPGConfig
+from dcrl.data import Episode, PolicySnapshot
+from dcrl.envs import TaskSpec
+
+from .networks import Actor, Critic, actor_weights_to_numpy, init_weights
+from .normalizer import RunningNormalizer
+from .sampling import TransitionBatch, her_future_goals
+
+TARGET_UPDATE_INTERVAL = 40
+"""Updates between target-network updates: baselines' n_batches per cycle. Set 1 to update after every step."""
+
+MAX_ACTION = 1.0
+"""Actions are in [-1, 1] for every Fetch task."""
+
+_NORMALIZER_STREAM = 1
+"""Second seed word of the generator that picks normalizer transitions; distinct from the learner's stream."""
+
+
+@dataclass(frozen=True)
+class UpdateMetrics:
+    critic_loss: float
+    actor_loss: float
+    mean_q: float
+    """Mean online Q(s, a, g) over the batch."""
+
+
+class DDPG:
+    def __init__(
+        self,
+        task: TaskSpec,
+        config: DDPGConfig,
+        seed: int,
+        relabel_probability: float = 0.8,
+        target_update_interval: int = TARGET_UPDATE_INTERVAL,
+    ) -> None:
+        if target_update_interval < 1:
+            raise ValueError(f"target_update_interval = {target_update_interval}; it must be an integer >= 1")
+        if not 0.0 <= relabel_probability <= 1.0:
+            raise ValueError(f"relabel_probability = {relabel_probability}; it must lie in [0, 1]")
+        self.task = task
+        self.config = config
+        self.seed = seed
+        self.relabel_probability = relabel_probability
+        self.target_update_interval = target_update_interval
+        self.clip_return = 1.0 / (1.0 - config.gamma)
+        self.updates = 0
+
+        dims = (task.observation_dim, task.goal_dim, task.action_dim, config.hidden_size, config.hidden_layers)
+        generator = torch.Generator().manual_seed(seed)
+        self.actor = Actor(*dims, max_action=MAX_ACTION)
+        self.critic = Critic(*dims, max_action=MAX_ACTION)
+        init_weights(self.actor, generator)
+        init_weights(self.critic, generator)
+        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        # fused: one kernel for all parameters; on CPU ~2.4x faster than the default per-tensor loop, same math.
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True)
+        self._actor_parameters: list[torch.Tensor] = list(self.actor.parameters())
+        self._online_parameters: list[torch.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
+        self._target_parameters: list[torch.Tensor] = [
+            *self.target_actor.parameters(),
+            *self.target_critic.parameters(),
+        ]
+
+        self.observation_normalizer = RunningNormalizer(
+            task.observation_dim, config.normalizer_eps, config.clip_observation, config.normalizer_clip
+        )
+        # baselines clips goals with clip_obs too before normalizing them.
+        self.goal_normalizer = RunningNormalizer(
+            task.goal_dim, config.normalizer_eps, config.clip_observation, config.normalizer_clip
+        )
+        self._rng = np.random.default_rng([seed, _NORMALIZER_STREAM])
+
+    def update_normalizers(self, episode: Episode) -> None:
+        """Update the normalizers with T HER-relabeled transitions sampled from the new episode.
+
+        This is baselines' store_episode: it samples as many transitions as the episode has, with replacement and
+        with the same "future" relabeling as training batches, and updates the observation statistics with their
+        observations and the goal statistics with their (mostly relabeled) goals. The goal statistics therefore
+        follow the goals the networks are trained on, not only the goals the actors pursued.
+        """
+        steps = episode.length
+        step = self._rng.integers(0, steps, size=steps)
+        episode_index = np.zeros(steps, dtype=np.int64)
+        goal = her_future_goals(
+            episode.achieved_goal[None], episode.goal[None], episode_index, step, self.relabel_probability, self._rng
+        )
+        self.observation_normalizer.update(episode.observation[step])
+        self.goal_normalizer.update(goal)
+
+    def update(self, batch: TransitionBatch) -> UpdateMetrics:
+        """One gradient step of critic and actor on `batch`, then the target update when it is due."""
+        _check_float32(batch)
+        observation = self.observation_normalizer.normalize_tensor(torch.from_numpy(batch.observation))
+        next_observation = self.observation_normalizer.normalize_tensor(torch.from_numpy(batch.next_observation))
+        goal = self.goal_normalizer.normalize_tensor(torch.from_numpy(batch.goal))
+        action = torch.from_numpy(batch.action)
+        reward = torch.from_numpy(batch.reward)
+
+        with torch.no_grad():
+            next_q = self.target_critic(next_observation, goal, self.target_actor(next_observation, goal))
+            target_q = torch.clamp_(reward + self.config.gamma * next_q, -self.clip_return, 0.0)
+        q = self.critic(observation, goal, action)
+        critic_loss = torch.mean(torch.square(q - target_q))
+
+        policy_action = self.actor(observation, goal)
+        actor_loss = -torch.mean(self.critic(observation, goal, policy_action)) + self.config.action_l2 * torch.mean(
+            torch.square(policy_action / MAX_ACTION)
+        )
+
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        # Only the actor's gradients: the critic's weights must not learn from the actor loss, and not computing
+        # their weight gradients saves work (the gradient still flows through the critic to the action).
+        actor_loss.backward(inputs=self._actor_parameters)
+        self.critic_optimizer.step()
+        self.actor_optimizer.step()
+
+        self.updates += 1
+        if self.updates % self.target_update_interval == 0:
+            self.update_target_networks()
+        return UpdateMetrics(critic_loss=critic_loss.item(), actor_loss=actor_loss.item(), mean_q=q.mean().item())
+
+    @torch.no_grad()
+    def update_target_networks(self) -> None:
+        """target <- polyak * target + (1 - polyak) * online, for all parameters in one fused call."""
+        torch._foreach_lerp_(self._target_parameters, self._online_parameters, 1.0 - self.config.polyak)
+
+    @torch.no_grad()
+    def act(self, observation: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Deterministic actions for raw observations (B, obs_dim) and goals (B, goal_dim), float32."""
+        normalized_observation = torch.from_numpy(self.observation_normalizer.normalize(observation))
+        normalized_goal = torch.from_numpy(self.goal_normalizer.normalize(goal))
+        return self.actor(normalized_observation, normalized_goal).numpy()
+
+    def snapshot(self, version: int) -> PolicySnapshot:
+        return PolicySnapshot(
+            version=version,
+            actor_weights=actor_weights_to_numpy(self.actor),
+            observation_stats=self.observation_normalizer.stats(),
+            goal_stats=self.goal_normalizer.stats(),
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "target_actor": self.target_actor.state_dict(),
+            "target_critic": self.target_critic.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "observation_normalizer": self.observation_normalizer.state_dict(),
+            "goal_normalizer": self.goal_normalizer.state_dict(),
+            "updates": self.updates,
+            "rng": self._rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.target_actor.load_state_dict(state["target_actor"])
+        self.target_critic.load_state_dict(state["target_critic"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.observation_normalizer.load_state_dict(state["observation_normalizer"])
+        self.goal_normalizer.load_state_dict(state["goal_normalizer"])
+        self.updates = int(state["updates"])
+        self._rng.bit_generator.state = state["rng"]
+
+
+def _check_float32(batch: TransitionBatch) -> None:
+    for name in ("observation", "action", "reward", "next_observation", "goal"):
+        array = getattr(batch, name)
+        if array.dtype != np.float32:
+            raise TypeError(f"TransitionBatch.{name} is {array.dtype}; DDPG trains on float32 batches only")

@@ -1,0 +1,154 @@
+"""The learner's state and one update step, without any transport: replay buffer, DDPG and the sampling generator.
+
+The serial trainer calls this directly; the learner service wraps it with Zenoh. Everything a resumed run needs is in
+`save` (the replay buffer optionally), so an interrupted run continues with the identical sequence of updates.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dcrl import seeding
+from dcrl.config import RunConfig, Strategy
+from dcrl.data import Episode, PolicySnapshot
+from dcrl.envs import RewardFunction
+
+from .ddpg import DDPG, UpdateMetrics
+from .replay import EpisodeReplayBuffer
+from .sampling import TransitionBatch, sample_training_batches
+
+CHECKPOINT_FORMAT = 1
+
+MAX_BATCHES_PER_DRAW = 64
+"""update_many draws at most this many batches at once (~6 MB at 384 transitions of FetchPush each)."""
+
+
+class Learner:
+    def __init__(self, config: RunConfig, reward_fn: RewardFunction) -> None:
+        self.config = config.resolved()
+        self.task = self.config.task
+        self.reward_fn = reward_fn
+        self.buffer = EpisodeReplayBuffer(self.task, self.config.replay.capacity)
+        self.ddpg = DDPG(
+            self.task, self.config.ddpg, self.config.seed, relabel_probability=self.config.replay.relabel_probability
+        )
+        self.rng = seeding.learner_rng(self.config.seed)
+        self.augmentation_goals = np.zeros((0, self.task.goal_dim), dtype=np.float32)
+        # Transition augmentation is part of the curriculum: plain HER runs never use it, and its ablation switch
+        # turns it off (Section V, "w/o TA").
+        curriculum = self.config.curriculum
+        self.transition_augmentation = curriculum.strategy is Strategy.DCRL and curriculum.transition_augmentation
+        self.samples_drawn = 0
+        self.snapshots_taken = 0
+
+    @property
+    def updates(self) -> int:
+        return self.ddpg.updates
+
+    def add_episode(self, episode: Episode) -> None:
+        """Store a finished episode and update the normalizers with it (baselines' store_episode)."""
+        self.buffer.add(episode)  # validates first, so a refused episode leaves the normalizers untouched
+        self.ddpg.update_normalizers(episode)
+
+    def set_augmentation_goals(self, goals: np.ndarray) -> None:
+        """Replace the goals of transition augmentation with the curriculum's B_ag u B_aug (M, goal_dim)."""
+        goal_dim = self.task.goal_dim
+        if goals.ndim != 2 or goals.shape[1] != goal_dim:
+            raise ValueError(f"augmentation goals have shape {goals.shape}; they must be (M, {goal_dim})")
+        if not np.isfinite(goals).all():
+            raise ValueError("augmentation goals hold NaN or inf")
+        self.augmentation_goals = np.array(goals, dtype=np.float32)
+
+    def sample_batches(self, n: int) -> list[TransitionBatch]:
+        """The next n training batches: batch_size HER transitions each, plus the augmented ones when they apply."""
+        if len(self.buffer) == 0:
+            raise RuntimeError("the learner has no transitions yet: add episodes before sampling or updating")
+        augmenting = self.transition_augmentation and self.augmentation_goals.shape[0] > 0
+        return sample_training_batches(
+            self.buffer,
+            n,
+            self.config.ddpg.batch_size,
+            self.config.replay.relabel_probability,
+            self.augmentation_goals,
+            self.config.curriculum.augmented_transitions if augmenting else 0,
+            self.reward_fn,
+            self.rng,
+        )
+
+    def sample_batch(self) -> TransitionBatch:
+        return self.sample_batches(1)[0]
+
+    def update(self) -> UpdateMetrics:
+        """One gradient step on a fresh batch.
+
+        `samples_drawn` grows by batch_size: the samples-per-insert ratio counts HER replay samples, and the augmented
+        transitions come on top of them (as in the paper, where the augmented batch is extra).
+        """
+        return self.update_many(1)[0]
+
+    def update_many(self, n: int) -> list[UpdateMetrics]:
+        """n gradient steps, their batches drawn together up front.
+
+        The same as n calls of `update` in distribution (batches depend on the buffer and the generator, never on
+        the weights, and nothing is added in between), but faster: drawing n batches at once pays numpy's per-call
+        cost once instead of n times. The serial trainer and the learner service call this with the updates owed.
+        """
+        if n < 1:
+            raise ValueError(f"update_many({n}): the number of updates must be >= 1")
+        metrics: list[UpdateMetrics] = []
+        for first in range(0, n, MAX_BATCHES_PER_DRAW):  # bounded draws keep memory flat for any n
+            for batch in self.sample_batches(min(MAX_BATCHES_PER_DRAW, n - first)):
+                metrics.append(self.ddpg.update(batch))
+                self.samples_drawn += self.config.ddpg.batch_size
+        return metrics
+
+    def snapshot(self) -> PolicySnapshot:
+        """The current policy; its version is the number of snapshots taken so far, this one included (1, 2, ...)."""
+        self.snapshots_taken += 1
+        return self.ddpg.snapshot(self.snapshots_taken)
+
+    def save(self, path: str | Path, include_replay: bool = True) -> None:
+        """Write everything needed to resume (written to a temporary file first, so a crash leaves the old one)."""
+        path = Path(path)
+        state: dict[str, Any] = {
+            "format": CHECKPOINT_FORMAT,
+            "config": self.config.to_dict(),
+            "ddpg": self.ddpg.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "samples_drawn": self.samples_drawn,
+            "snapshots_taken": self.snapshots_taken,
+            "augmentation_goals": torch.from_numpy(self.augmentation_goals),
+            "replay": self.buffer.state_dict() if include_replay else None,
+        }
+        temporary = path.with_name(path.name + ".tmp")
+        torch.save(state, temporary)
+        os.replace(temporary, path)
+
+    def load(self, path: str | Path) -> None:
+        """Resume from `save`; a checkpoint saved without replay leaves this learner's buffer as it is."""
+        state = torch.load(Path(path), weights_only=True)
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not a learner checkpoint of format {CHECKPOINT_FORMAT}")
+        saved = RunConfig.from_dict(state["config"])
+        for what, mine, theirs in (
+            ("env_id", self.config.env_id, saved.env_id),
+            ("ddpg", self.config.ddpg, saved.ddpg),
+            ("replay", self.config.replay, saved.replay),
+        ):
+            if mine != theirs:
+                raise ValueError(
+                    f"{path} was saved with {what} = {theirs}, this learner has {mine}: "
+                    "build the learner from the checkpoint's config to resume it"
+                )
+        self.ddpg.load_state_dict(state["ddpg"])
+        self.rng.bit_generator.state = state["rng"]
+        self.samples_drawn = int(state["samples_drawn"])
+        self.snapshots_taken = int(state["snapshots_taken"])
+        self.augmentation_goals = state["augmentation_goals"].numpy().copy()
+        if state["replay"] is not None:
+            self.buffer.load_state_dict(state["replay"])

@@ -1,0 +1,96 @@
+"""Goal-conditioned actor and critic (UVFA): MLPs on normalized (observation, goal), as in openai/baselines HER."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def _mlp(input_dim: int, output_dim: int, hidden_size: int, hidden_layers: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    width = input_dim
+    for _ in range(hidden_layers):
+        layers += [nn.Linear(width, hidden_size), nn.ReLU()]
+        width = hidden_size
+    layers.append(nn.Linear(width, output_dim))
+    return nn.Sequential(*layers)
+
+
+def init_weights(module: nn.Module, generator: torch.Generator) -> None:
+    """Glorot-uniform weights and zero biases (baselines' TF dense-layer default), from an explicit generator.
+
+    An explicit generator keeps initialization reproducible without touching torch's global random state.
+    """
+    for layer in module.modules():
+        if isinstance(layer, nn.Linear):
+            nn.init.xavier_uniform_(layer.weight, generator=generator)
+            nn.init.zeros_(layer.bias)
+
+
+class Actor(nn.Module):
+    """pi(s, g) = max_action * tanh(MLP([s, g])), on normalized observation and goal."""
+
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        action_dim: int,
+        hidden_size: int = 256,
+        hidden_layers: int = 3,
+        max_action: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.max_action = max_action
+        self.net = _mlp(observation_dim + goal_dim, action_dim, hidden_size, hidden_layers)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.net(torch.cat((observation, goal), dim=-1)))
+
+
+class Critic(nn.Module):
+    """Q(s, g, a) = MLP([s, g, a / max_action]), on normalized observation and goal."""
+
+    def __init__(
+        self,
+        observation_dim: int,
+        goal_dim: int,
+        action_dim: int,
+        hidden_size: int = 256,
+        hidden_layers: int = 3,
+        max_action: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.max_action = max_action
+        self.net = _mlp(observation_dim + goal_dim + action_dim, 1, hidden_size, hidden_layers)
+
+    def forward(self, observation: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q values of shape (B,)."""
+        inputs = torch.cat((observation, goal, action / self.max_action), dim=-1)
+        return self.net(inputs).squeeze(-1)
+
+
+def actor_weights_to_numpy(actor: Actor) -> dict[str, np.ndarray]:
+    """The actor's state_dict as float32 numpy copies, for a `PolicySnapshot` (safe to send or keep)."""
+    return {name: tensor.detach().to(torch.float32).numpy().copy() for name, tensor in actor.state_dict().items()}
+
+
+def load_actor_weights(actor: Actor, weights: dict[str, np.ndarray]) -> None:
+    """Load float32 numpy weights from `actor_weights_to_numpy` into an actor of the same shape."""
+    expected = actor.state_dict()
+    missing = sorted(set(expected) - set(weights))
+    unexpected = sorted(set(weights) - set(expected))
+    if missing or unexpected:
+        raise ValueError(
+            f"actor weights do not fit this network: missing {missing}, unexpected {unexpected}; "
+            "build the actor with the learner's hidden_size and hidden_layers"
+        )
+    for name, tensor in expected.items():
+        if tuple(weights[name].shape) != tuple(tensor.shape):
+            raise ValueError(
+                f"actor weight {name!r} has shape {tuple(weights[name].shape)}, the network needs "
+                f"{tuple(tensor.shape)}; build the actor with the learner's hidden_size and hidden_layers"
+            )
+    actor.load_state_dict(
+        {name: torch.from_numpy(np.asarray(array, dtype=np.float32)) for name, array in weights.items()}
+    )
