@@ -107,14 +107,14 @@ class ScheduleConfig:
     """Replay samples drawn per transition inserted: the paper's 40 updates x 256 per 2 x 50 env steps per worker."""
     min_replay_transitions: int = 100
     """The learner waits for this many transitions before its first update."""
-    samples_per_insert_tolerance: float = 0.1
-    """How far (as a fraction of the ratio) the distributed rate limiter lets samples/insert drift before it waits."""
     eval_every_env_steps: int = 5000
     """An "epoch": test success of the deterministic policy on the task's own goals after this many env steps."""
     eval_episodes: int = 10
     broadcast_every_updates: int = 40
     """The learner publishes new weights every this many updates."""
     checkpoint_every_env_steps: int = 50_000
+    stop_at_test_success: float | None = None
+    """End the run early at the first epoch whose test success reaches this (None: run the whole budget)."""
 
 
 @dataclass(frozen=True)
@@ -187,11 +187,12 @@ class RunConfig:
         _positive_int("schedule.total_env_steps", sched.total_env_steps)
         _positive("schedule.samples_per_insert", sched.samples_per_insert)
         _positive_int("schedule.min_replay_transitions", sched.min_replay_transitions)
-        _positive("schedule.samples_per_insert_tolerance", sched.samples_per_insert_tolerance)
         _positive_int("schedule.eval_every_env_steps", sched.eval_every_env_steps)
         _positive_int("schedule.eval_episodes", sched.eval_episodes)
         _positive_int("schedule.broadcast_every_updates", sched.broadcast_every_updates)
         _positive_int("schedule.checkpoint_every_env_steps", sched.checkpoint_every_env_steps)
+        if sched.stop_at_test_success is not None:
+            _closed_interval("schedule.stop_at_test_success", sched.stop_at_test_success, 0.0, 1.0)
         _positive_int("torch_threads", self.torch_threads)
         if self.seed < 0:
             raise ConfigError(f"seed = {self.seed}; allowed: an integer >= 0")

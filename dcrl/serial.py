@@ -22,7 +22,7 @@ from dcrl.runs import EpochMetrics, EpochTally, RunFolder
 from dcrl.services.actor.policy import Policy
 from dcrl.services.actor.rollout import ExplorationNoise, evaluate, run_episode
 from dcrl.services.curriculum import make_goal_strategy
-from dcrl.services.learner import Learner, SamplesPerInsertLimiter
+from dcrl.services.learner import Learner, run_rate_limiter
 
 
 class SerialTrainer:
@@ -34,11 +34,7 @@ class SerialTrainer:
         self.task = task
         self.learner = Learner(self.config, make_reward_function(task.env_id))
         self.strategy = make_goal_strategy(self.config)
-        self.limiter = SamplesPerInsertLimiter(
-            samples_per_insert=self.config.schedule.samples_per_insert,
-            min_size_to_sample=self.config.schedule.min_replay_transitions,
-            error_buffer=float(self.config.ddpg.batch_size),
-        )
+        self.limiter = run_rate_limiter(self.config)
         actors = self.config.actor.n_actors
         self.envs = [make_env(task.env_id) for _ in range(actors)]
         self.actor_rngs = [seeding.actor_rng(self.config.seed, i) for i in range(actors)]
@@ -101,7 +97,12 @@ class SerialTrainer:
         self.curriculum = self.strategy.state()
         return self.test_success
 
-    def run(self, on_epoch: Callable[[EpochMetrics], None] | None = None) -> list[EpochMetrics]:
+    def run(
+        self,
+        on_epoch: Callable[[EpochMetrics], None] | None = None,
+        stop_early: Callable[[], bool] | None = None,
+    ) -> list[EpochMetrics]:
+        """Train to the step budget, or until `stop_early()` says so after an epoch; the epochs' metrics."""
         schedule = self.config.schedule
         start = time.perf_counter()
         next_eval = schedule.eval_every_env_steps
@@ -130,6 +131,11 @@ class SerialTrainer:
                     self.run_folder.log_epoch(metrics)
                 if on_epoch is not None:
                     on_epoch(metrics)
+                if stop_early is not None and stop_early():
+                    break
+                target = schedule.stop_at_test_success
+                if target is not None and self.test_success >= target:
+                    break
         if self.run_folder is not None:
             self.learner.save(self.run_folder.checkpoints / "latest.pt")
         return self.history

@@ -215,4 +215,9 @@ def test_stop_message_from_the_learner_ends_the_run_at_the_budget(tmp_path_facto
         services.stop()
     rows = read_metrics(services.folder)
     assert [row["env_steps"] for row in rows] == [300, 600]
+    # The learner evaluates each epoch after exactly the updates its env steps are owed, as the serial trainer does:
+    # (inserted - min_replay_transitions) * samples_per_insert / batch_size, rounded down.
+    schedule = config.schedule
+    owed = [int((steps - schedule.min_replay_transitions) * schedule.samples_per_insert // 256) for steps in (300, 600)]
+    assert [int(row["updates"]) for row in rows] == owed
     assert not port_is_bound(services.port)

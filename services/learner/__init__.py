@@ -5,7 +5,7 @@ from .ddpg import DDPG, TARGET_UPDATE_INTERVAL, UpdateMetrics
 from .learner import Learner
 from .networks import Actor, Critic, actor_weights_to_numpy, load_actor_weights
 from .normalizer import RunningNormalizer, normalize_with_stats
-from .rate_limiter import SamplesPerInsertLimiter
+from .rate_limiter import SamplesPerInsertLimiter, run_rate_limiter
 from .replay import EpisodeReplayBuffer
 from .sampling import (
     TransitionBatch,
@@ -39,4 +39,5 @@ __all__ = [
     "sample_her_batch",
     "sample_training_batches",
     "sample_transition_indices",
+    "run_rate_limiter",
 ]

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import math
 
+from dcrl.config import RunConfig
+
 
 class SamplesPerInsertLimiter:
     def __init__(self, samples_per_insert: float, min_size_to_sample: int, error_buffer: float) -> None:
@@ -111,3 +113,16 @@ class SamplesPerInsertLimiter:
 def _check_count(what: str, n: int) -> None:
     if n < 1:
         raise ValueError(f"{what}({n}): the count of items must be >= 1")
+
+
+def run_rate_limiter(config: RunConfig) -> SamplesPerInsertLimiter:
+    """The limiter of a run, serial or distributed alike.
+
+    Its error buffer is one episode's samples plus one batch. The learner trains only the updates it is owed (never
+    ahead of the samples-per-insert line), and the limiter lets an episode in once the learner is within one batch of
+    that line, so the error stays in [0, one episode's samples + one batch): the ratio never drifts by more than one
+    episode, whatever the speeds of actors and learner.
+    """
+    ratio = config.schedule.samples_per_insert
+    window = config.task.max_episode_steps * ratio + config.ddpg.batch_size
+    return SamplesPerInsertLimiter(ratio, config.schedule.min_replay_transitions, window)

@@ -36,22 +36,12 @@ from dcrl.services.actor.rollout import evaluate
 from dcrl.services.runtime import Inbox, LatestSlot, Received, ServiceRuntime
 
 from .learner import Learner
-from .rate_limiter import SamplesPerInsertLimiter
+from .rate_limiter import run_rate_limiter
 
 log = logging.getLogger("dcrl.learner")
 
 CREDIT_WINDOW = 2
 """Episodes an actor may have published but not yet inserted; the actors pause beyond it (see protocol README)."""
-
-
-def rate_limit_window(config: RunConfig) -> float:
-    """The limiter's error buffer: the narrowest window that fits one episode's inserts and one batch's samples.
-
-    Narrower windows make inserts and samples block each other (see rate_limiter.py); wider ones let the ratio drift
-    further within a run, so the run keeps samples/insert within this many samples of the configured ratio.
-    """
-    ratio = config.schedule.samples_per_insert
-    return max(ratio, (config.ddpg.batch_size + config.task.max_episode_steps * ratio) / 2)
 
 
 class LearnerService:
@@ -62,9 +52,7 @@ class LearnerService:
         self.keys: Keys = runtime.keys
         self.task = config.task
         self.learner = Learner(config, make_reward_function(self.task.env_id))
-        self.limiter = SamplesPerInsertLimiter(
-            config.schedule.samples_per_insert, config.schedule.min_replay_transitions, rate_limit_window(config)
-        )
+        self.limiter = run_rate_limiter(config)
         self.episodes = Inbox("learner episodes", capacity=4096)
         self.curriculum_updates = LatestSlot()
         self.pending: collections.deque[Episode] = collections.deque()
@@ -78,6 +66,7 @@ class LearnerService:
         self.test_success = 0.0
         self.tally = EpochTally()
         self.last_eval_steps = -1
+        self.next_eval = min(config.schedule.eval_every_env_steps, config.schedule.total_env_steps)
         self.started = time.perf_counter()
         self._credits_sent = 0.0
 
@@ -134,7 +123,12 @@ class LearnerService:
     def insert_allowed(self) -> bool:
         """Insert pending episodes while the limiter allows; True if any was inserted."""
         inserted_any = False
-        while self.pending and self.limiter.can_insert(self.task.max_episode_steps):
+        # An epoch's evaluation sees exactly its env steps: later episodes wait until it is done.
+        while (
+            self.pending
+            and self.env_steps < self.next_eval
+            and self.limiter.can_insert(self.task.max_episode_steps)
+        ):
             episode = self.pending.popleft()
             self.learner.add_episode(episode)
             self.limiter.insert(episode.length)
@@ -152,10 +146,14 @@ class LearnerService:
         self.credits_publisher.put(encode_credits(Credits(self.runtime.instance, dict(self.inserted))))
 
     def train_allowed(self, max_updates: int) -> int:
-        """Up to max_updates updates while the limiter allows; returns how many were done."""
+        """Up to max_updates of the updates the inserted transitions are owed; returns how many were done.
+
+        Never ahead of the samples-per-insert line, exactly as the serial trainer: when the actors lag, the learner
+        waits, so a learning curve in env steps does not depend on which side is faster.
+        """
         batch = self.config.ddpg.batch_size
         done = 0
-        while done < max_updates and self.limiter.can_sample(batch):
+        while done < max_updates and self.limiter.updates_owed(batch) > 0:
             metrics = self.learner.update()
             self.tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q)
             self.limiter.sample(batch)
@@ -203,32 +201,38 @@ class LearnerService:
 
     # --- the loop --------------------------------------------------------------------------------------------------
 
+    def done(self) -> bool:
+        """The budget is spent and evaluated, or an evaluation reached stop_at_test_success."""
+        target = self.config.schedule.stop_at_test_success
+        reached = target is not None and self.last_eval_steps >= 0 and self.test_success >= target
+        budget = self.config.schedule.total_env_steps
+        return (self.env_steps >= budget and self.last_eval_steps == self.env_steps) or reached
+
+    def done_reason(self) -> str:
+        if self.env_steps >= self.config.schedule.total_env_steps:
+            return f"total_env_steps {self.config.schedule.total_env_steps} reached"
+        return f"test success {self.test_success:.2f} reached stop_at_test_success"
+
     def run_until_done(self) -> None:
         schedule = self.config.schedule
-        next_eval = schedule.eval_every_env_steps
         next_checkpoint = schedule.checkpoint_every_env_steps
-        while not self.runtime.should_stop() and self.env_steps < schedule.total_env_steps:
+        batch = self.config.ddpg.batch_size
+        while not self.runtime.should_stop() and not self.done():
             inserted = self.insert_allowed()
             trained = self.train_allowed(max_updates=8)
-            if not inserted and not trained:
-                self.receive(wait=0.02)  # nothing to do: the actors are behind; wait for an episode
-            else:
-                self.receive(wait=0.0)
-            if self.env_steps >= next_eval:
-                next_eval += schedule.eval_every_env_steps
+            # Nothing to do means the actors are behind: wait for an episode instead of spinning.
+            self.receive(wait=0.0 if inserted or trained else 0.02)
+            if self.env_steps >= self.next_eval and self.limiter.updates_owed(batch) == 0:
                 self.evaluate()
+                self.next_eval = min(self.next_eval + schedule.eval_every_env_steps, schedule.total_env_steps)
             if self.run_folder is not None and self.env_steps >= next_checkpoint:
                 next_checkpoint += schedule.checkpoint_every_env_steps
                 self.learner.save(self.run_folder.checkpoint_path(self.env_steps), include_replay=False)
             self.runtime.publish_status(self.status())
-        if self.env_steps >= schedule.total_env_steps:
-            # The last epoch: train out what the final inserts are owed, then evaluate, unless that just happened.
-            self.train_allowed(max_updates=self.limiter.updates_owed(self.config.ddpg.batch_size))
+        if self.done():
             self.broadcast(self.learner.snapshot())
-            if self.last_eval_steps != self.env_steps:
-                self.evaluate()
             self.runtime.publish_status(self.status(), force=True)
-            self.runtime.publish_stop(f"total_env_steps {schedule.total_env_steps} reached")
+            self.runtime.publish_stop(self.done_reason())
         if self.run_folder is not None:
             self.learner.save(self.run_folder.checkpoints / "latest.pt", include_replay=False)
 
