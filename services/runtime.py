@@ -79,7 +79,6 @@ class LatestSlot:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._value: Received | None = None
-        self.received = 0
 
     def callback(self, sample: zenoh.Sample) -> None:
         self.put(Received(str(sample.key_expr), sample.payload.to_bytes()))
@@ -87,7 +86,6 @@ class LatestSlot:
     def put(self, value: Received) -> None:
         with self._lock:
             self._value = value
-            self.received += 1
 
     def take(self) -> Received | None:
         with self._lock:
@@ -107,14 +105,19 @@ class Rejections:
         return sum(self.by_reason.values())
 
     def decode(self, decoder: Callable[[bytes], T], message: Received) -> T | None:
+        """The decoded message, or None after counting and logging why it was rejected."""
         try:
             return decoder(message.payload)
         except ProtocolError as error:
-            reason = type(error).__name__
-            self.by_reason[reason] += 1
-            if self.by_reason[reason] <= 5 or self.by_reason[reason] % 100 == 0:
-                log.warning("%s rejected a message on %s (%s): %s", self.service, message.key, reason, error)
+            self.reject(message.key, type(error).__name__, str(error))
             return None
+
+    def reject(self, key: str, reason: str, detail: str) -> None:
+        self.by_reason[reason] += 1
+        # The first few of each kind in full, then one in a hundred: a flood of garbage cannot flood the log.
+        if self.by_reason[reason] <= 5 or self.by_reason[reason] % 100 == 0:
+            log.warning("%s rejected a message on %s (%s, %d so far): %s", self.service, key, reason,
+                        self.by_reason[reason], detail)  # fmt: skip
 
 
 def publisher(session: zenoh.Session, key: str, qos: PublisherQoS) -> zenoh.Publisher:

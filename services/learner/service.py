@@ -23,6 +23,7 @@ from dcrl.protocol import (
     TEST_RESULT_QOS,
     Credits,
     Keys,
+    ProtocolError,
     decode_curriculum,
     decode_episode,
     encode_credits,
@@ -39,9 +40,6 @@ from .learner import Learner
 from .rate_limiter import run_rate_limiter
 
 log = logging.getLogger("dcrl.learner")
-
-CREDIT_WINDOW = 2
-"""Episodes an actor may have published but not yet inserted; the actors pause beyond it (see protocol README)."""
 
 
 class LearnerService:
@@ -108,15 +106,15 @@ class LearnerService:
     def _accept(self, message: Received) -> None:
         try:
             actor_id = self.keys.actor_id_of(message.key)
-        except ValueError as error:
-            self.runtime.rejections.by_reason[type(error).__name__] += 1
+        except ProtocolError as error:
+            self.runtime.rejections.reject(message.key, type(error).__name__, str(error))
             return
         episode = self.runtime.rejections.decode(lambda payload: decode_episode(payload, self.task), message)
         if episode is None:
             return
         if episode.actor_id != actor_id or episode.length != self.task.max_episode_steps:
-            self.runtime.rejections.by_reason["EpisodeKeyMismatch"] += 1
-            log.warning("episode on %s claims actor %d and %d steps", message.key, episode.actor_id, episode.length)
+            detail = f"claims actor {episode.actor_id} and {episode.length} steps; the replay takes whole episodes"
+            self.runtime.rejections.reject(message.key, "EpisodeMismatch", detail)
             return
         self.pending.append(episode)
 
@@ -124,11 +122,7 @@ class LearnerService:
         """Insert pending episodes while the limiter allows; True if any was inserted."""
         inserted_any = False
         # An epoch's evaluation sees exactly its env steps: later episodes wait until it is done.
-        while (
-            self.pending
-            and self.env_steps < self.next_eval
-            and self.limiter.can_insert(self.task.max_episode_steps)
-        ):
+        while self.pending and self.env_steps < self.next_eval and self.limiter.can_insert(self.task.max_episode_steps):
             episode = self.pending.popleft()
             self.learner.add_episode(episode)
             self.limiter.insert(episode.length)
