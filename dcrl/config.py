@@ -261,7 +261,7 @@ def _coerce(hint: Any, raw: Any, name: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         options = [a for a in typing.get_args(hint) if a is not type(None)]
         return None if raw is None else _coerce(options[0], raw, name)
-    if dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return _from_plain(hint, raw, name + ".")
     if isinstance(hint, type) and issubclass(hint, enum.Enum):
         try:

@@ -114,7 +114,9 @@ def make_env(
         env = gym.make(spec.env_id)
     else:
         env = gym.make(spec.env_id, render_mode=render_mode, width=width or 480, height=height or 360)
-    observation = env.observation_space["observation"].shape[0]
+    spaces = env.observation_space
+    assert isinstance(spaces, gym.spaces.Dict), f"{env_id} is not a goal-conditioned (Dict observation) env"
+    observation = int(np.prod(spaces["observation"].shape or ()))
     if observation != spec.observation_dim:
         raise RuntimeError(f"{env_id}: observation has {observation} dims, its TaskSpec says {spec.observation_dim}")
     return env
