@@ -73,13 +73,13 @@ class Services:
         self.folder.mkdir(parents=True, exist_ok=True)
         (self.folder / "config.json").write_text(json.dumps(self.config.to_dict()))
         if self.router:
-            self._spawn("router", [sys.executable, "-m", "dcrl", "router", "--listen", f"tcp/127.0.0.1:{self.port}"])
+            self.spawn("router", [sys.executable, "-m", "dcrl", "router", "--listen", f"tcp/127.0.0.1:{self.port}"])
             time.sleep(1.0)
-        self._spawn("curriculum", self.command("curriculum"))
-        self._spawn("learner", self.command("learner", "--run-dir", str(self.folder)))
-        self._spawn("actors", self.command("actor", "--n", str(actors), "--first-id", "0"))
+        self.spawn("curriculum", self.command("curriculum"))
+        self.spawn("learner", self.command("learner", "--run-dir", str(self.folder)))
+        self.spawn("actors", self.command("actor", "--n", str(actors), "--first-id", "0"))
 
-    def _spawn(self, name: str, command: list[str]) -> None:
+    def spawn(self, name: str, command: list[str]) -> None:
         log = (self.folder / f"{name}.log").open("w")
         self.processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 

@@ -221,3 +221,34 @@ def test_stop_message_from_the_learner_ends_the_run_at_the_budget(tmp_path_facto
     owed = [int((steps - schedule.min_replay_transitions) * schedule.samples_per_insert // 256) for steps in (300, 600)]
     assert [int(row["updates"]) for row in rows] == owed
     assert not port_is_bound(services.port)
+
+
+def test_a_late_joining_actor_gets_the_current_weights_and_curriculum_at_once(tmp_path_factory):
+    # Weights are broadcast once, at the learner's start, and the curriculum publishes only on test results (none
+    # before 10**6 env steps): an actor that joins later can only have them from its `latest/*` query.
+    base = fast_config()
+    config = dataclasses.replace(
+        base,
+        schedule=dataclasses.replace(base.schedule, broadcast_every_updates=10**6, eval_every_env_steps=10**6),
+        curriculum=dataclasses.replace(base.curriculum, refit_every_episodes=10**6),
+    )
+    services = Services(config, tmp_path_factory.mktemp("late"))
+    services.start(actors=1)
+    monitor = Monitor(services)
+    try:
+        monitor.wait_for("training under way", lambda: (monitor.counter("learner", "episodes") or 0) >= 4, 90, services)
+        services.spawn("late-actor", services.command("actor", "--n", "1", "--first-id", "7"))
+        monitor.wait_for(
+            "the late actor's first episodes",
+            lambda: (monitor.counter("actor", "episodes", "7") or 0) >= 2,
+            60,
+            services,
+        )
+        assert monitor.counter("actor", "policy_version", "7") == monitor.counter("learner", "policy_version") == 1
+        assert monitor.counter("actor", "curriculum_version", "7") == monitor.counter(
+            "curriculum", "curriculum_version"
+        )
+    finally:
+        monitor.close()
+        codes = services.stop()
+    assert set(codes.values()) == {0}, services.logs()
