@@ -55,7 +55,9 @@ class Progress:
         self.statuses[(status.service, status.instance)] = status
 
     def of(self, service: str) -> list[Status]:
-        return [status for (name, _), status in self.statuses.items() if name == service]
+        """The instances of a service that reported within the last 5 s (a crashed actor drops out)."""
+        recent = time.time() - 5.0
+        return [s for (name, _), s in self.statuses.items() if name == service and s.wall_time >= recent]
 
     def counter(self, service: str, name: str) -> float:
         return sum(status.counters.get(name, 0.0) for status in self.of(service))
