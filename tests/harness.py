@@ -20,6 +20,18 @@ from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig, open_session
 
 
+def children(pid: int) -> list[int]:
+    """Direct child processes of pid (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(stat.parent.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return found
+
+
 def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))

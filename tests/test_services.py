@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import signal
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -17,7 +20,7 @@ from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
 from dcrl.protocol import decode_episode, decode_test_result, encode_test_result
 from dcrl.runs import read_metrics
 
-from .harness import Monitor, Services, port_is_bound
+from .harness import Monitor, Services, children, port_is_bound
 
 ALPHA = 0.5
 
@@ -252,3 +255,22 @@ def test_a_late_joining_actor_gets_the_current_weights_and_curriculum_at_once(tm
         monitor.close()
         codes = services.stop()
     assert set(codes.values()) == {0}, services.logs()
+
+
+def test_training_goes_on_when_an_actor_crashes(tmp_path_factory):
+    services = Services(fast_config(), tmp_path_factory.mktemp("crash"))
+    services.start(actors=2)
+    monitor = Monitor(services)
+    try:
+        monitor.wait_for("both actors at work", lambda: (monitor.counter("actor", "episodes") or 0) >= 2, 90, services)
+        group = services.processes["actors"].pid
+        # The spawned actors (multiprocessing's resource tracker is a child too).
+        actor_processes = [pid for pid in children(group) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        assert len(actor_processes) >= 2, actor_processes
+        os.kill(actor_processes[0], signal.SIGKILL)
+        steps = monitor.counter("learner", "env_steps")
+        monitor.wait_for("training to go on", lambda: monitor.counter("learner", "env_steps") > steps + 500, 60)
+        assert services.processes["learner"].poll() is None and services.processes["curriculum"].poll() is None
+    finally:
+        monitor.close()
+        services.stop()
