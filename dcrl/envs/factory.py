@@ -45,8 +45,8 @@ class TaskSpec:
 
 # The Fetch workspace: the robot base sits near x = 0.4 and the table top at z ~ 0.42; anything achieved or
 # desired lies well inside this box, including objects knocked off the table onto the floor (z = 0).
-_FETCH_GOAL_LOW = (-1.0, -1.0, -1.0)
-_FETCH_GOAL_HIGH = (3.5, 2.5, 2.5)
+FETCH_GOAL_LOW = (-1.0, -1.0, -1.0)
+FETCH_GOAL_HIGH = (3.5, 2.5, 2.5)
 
 
 def _gymnasium_robotics_task(env_id: str, obs_dim: int, table_top: bool, alpha: float, text: str) -> TaskSpec:
@@ -59,8 +59,8 @@ def _gymnasium_robotics_task(env_id: str, obs_dim: int, table_top: bool, alpha: 
         distance_threshold=0.05,
         table_top=table_top,
         default_alpha=alpha,
-        goal_low=_FETCH_GOAL_LOW,
-        goal_high=_FETCH_GOAL_HIGH,
+        goal_low=FETCH_GOAL_LOW,
+        goal_high=FETCH_GOAL_HIGH,
         source="gymnasium-robotics",
         description=text,
     )

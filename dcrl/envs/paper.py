@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium.utils import EzPickle
 
 # The factory owns the Fetch workspace box that every task's goal bounds use.
-from dcrl.envs.factory import _FETCH_GOAL_HIGH, _FETCH_GOAL_LOW, TaskSpec, register_task
+from dcrl.envs.factory import FETCH_GOAL_HIGH, FETCH_GOAL_LOW, TaskSpec, register_task
 
 with contextlib.redirect_stderr(io.StringIO()):  # gymnasium_robotics prints a notice about Adroit envs on import
     import gymnasium_robotics.envs as _gymnasium_robotics_envs
@@ -473,8 +473,8 @@ def _register() -> None:
                 distance_threshold=DISTANCE_THRESHOLD,
                 table_top=table_top,
                 default_alpha=0.5,  # the paper's explore ratio for every task but FetchSlide
-                goal_low=_FETCH_GOAL_LOW,
-                goal_high=_FETCH_GOAL_HIGH,
+                goal_low=FETCH_GOAL_LOW,
+                goal_high=FETCH_GOAL_HIGH,
                 source="dcrl (paper Section V.A)",
                 description=description,
             )
