@@ -17,7 +17,7 @@ import pytest
 
 from dcrl import data
 from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
-from dcrl.protocol import decode_episode, decode_test_result, encode_test_result
+from dcrl.protocol import decode_episode, decode_metrics, decode_test_result, encode_test_result
 from dcrl.runs import read_metrics
 
 from .harness import Monitor, Services, children, port_is_bound
@@ -44,7 +44,9 @@ def fast_config() -> RunConfig:
 def start(tmp_path_factory, router: bool):
     services = Services(fast_config(), tmp_path_factory.mktemp("router" if router else "peer"), router=router)
     services.start(actors=2)
-    monitor = Monitor(services, watch=(services.keys.all_episodes, services.keys.test_results))
+    monitor = Monitor(
+        services, watch=(services.keys.all_episodes, services.keys.test_results, services.keys.all_metrics)
+    )
     return services, monitor
 
 
@@ -103,6 +105,13 @@ def test_test_success_reaches_the_curriculum_and_moves_epsilon(peer):
         monitor.wait_for("a test result", lambda: None if inbox.empty() else inbox.get(), 120)[1]
     )
     assert 0.0 <= first.success_rate <= 1.0 and first.episodes == 3
+    # The same epoch's metrics go to loggers on the metrics key.
+    metrics_inbox = monitor.samples[services.keys.all_metrics]
+    epoch = decode_metrics(
+        monitor.wait_for("epoch metrics", lambda: None if metrics_inbox.empty() else metrics_inbox.get(), 10)[1]
+    )
+    assert epoch.service == "learner" and epoch.env_steps == first.env_steps
+    assert epoch.values["test_success"] == pytest.approx(first.success_rate)
 
     def epsilon_follows(rate: float) -> bool:
         return monitor.counter("curriculum", "test_success") == pytest.approx(rate) and monitor.counter(

@@ -9,6 +9,7 @@ policy after every epoch of env steps, and writes the run folder (metrics, Tenso
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import time
 
@@ -19,14 +20,17 @@ from dcrl.data import CurriculumState, Episode, PolicySnapshot, TestResult
 from dcrl.envs import make_env, make_reward_function
 from dcrl.protocol import (
     CURRICULUM_QOS,
+    METRICS_QOS,
     POLICY_QOS,
     TEST_RESULT_QOS,
     Credits,
     Keys,
+    Metrics,
     ProtocolError,
     decode_curriculum,
     decode_episode,
     encode_credits,
+    encode_metrics,
     encode_policy,
     encode_test_result,
 )
@@ -75,6 +79,7 @@ class LearnerService:
         self.policy_publisher = runtime.declare_publisher(keys.policy, POLICY_QOS)
         self.credits_publisher = runtime.declare_publisher(keys.credits, CURRICULUM_QOS)
         self.test_publisher = runtime.declare_publisher(keys.test_results, TEST_RESULT_QOS)
+        self.metrics_publisher = runtime.declare_publisher(keys.metrics(runtime.service, runtime.instance), METRICS_QOS)
         runtime.subscribe(keys.all_episodes, self.episodes.callback)
         runtime.subscribe(keys.curriculum, self.curriculum_updates.callback)
         self.snapshot_payload: bytes | None = None
@@ -157,6 +162,8 @@ class LearnerService:
         return done
 
     def evaluate(self) -> EpochMetrics:
+        # The epoch's policy is the learner's current one (as in the serial trainer): broadcast it, then test it.
+        self.broadcast(self.learner.snapshot())
         policy = Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg)
         episodes = self.config.schedule.eval_episodes
         self.test_success = evaluate(self.eval_env, policy, episodes, self.eval_rng)
@@ -175,6 +182,10 @@ class LearnerService:
         self.tally = EpochTally()
         if self.run_folder is not None:
             self.run_folder.log_epoch(metrics)
+        values = {name: float(value) for name, value in dataclasses.asdict(metrics).items() if name != "env_steps"}
+        self.metrics_publisher.put(
+            encode_metrics(Metrics(self.runtime.service, self.runtime.instance, self.env_steps, values))
+        )
         log.info("epoch at %d env steps: test success %.2f", self.env_steps, self.test_success)
         return metrics
 
