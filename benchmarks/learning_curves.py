@@ -19,6 +19,7 @@ from pathlib import Path
 
 from dcrl.cli import build_config
 from dcrl.config import RunConfig
+from dcrl.plots import load_curves, plot_curves
 from dcrl.runs import RunFolder, read_metrics
 
 
@@ -103,22 +104,14 @@ def summarize(runs: dict, out: Path) -> None:
             writer.writerow([step, *values])
             print(f"{step:>10}  " + "  ".join(f"{value:>9}" for value in values))
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib  # noqa: F401
     except ImportError:
         print("matplotlib not installed: no curves.png (pip install -e '.[plot]')")
         return
-    figure, axes = plt.subplots(figsize=(6, 4))
-    for (strategy, seed), rows in curves.items():
-        axes.plot([r["env_steps"] for r in rows], [r["test_success"] for r in rows], label=f"{strategy} seed {seed}")
-    axes.set_xlabel("env steps")
-    axes.set_ylabel("test success")
-    axes.set_ylim(-0.02, 1.02)
-    axes.legend()
-    figure.tight_layout()
-    figure.savefig(out / "curves.png", dpi=120)
+    folders = [folder for _, folder in runs.values() if (folder / "metrics.csv").is_file()]
+    config = next(iter(runs.values()))[0]
+    plot_curves(load_curves(folders), config.env_id, out / "curves.png")
+    print(f"wrote {out / 'curves.png'}")
 
 
 if __name__ == "__main__":

@@ -349,3 +349,31 @@ def router(
         typer.echo(f"router listening on {', '.join(listen or [f'tcp/127.0.0.1:{port}'])}")
         while not stop.is_set():
             stop.wait(0.5)
+
+
+@app.command()
+def plot(
+    run_dirs: Annotated[list[Path], typer.Argument(help="Run folders (each with config.json and metrics.csv).")],
+    out: Annotated[Path, typer.Option("--out", help="Figure file: .png or .pdf.")] = Path("curves.png"),
+    title: Annotated[str, typer.Option(help="Figure title; default the task id.")] = "",
+) -> None:
+    """Plot learning curves of run folders: mean test success and standard error across seeds, per method."""
+    from dcrl.plots import load_curves, plot_curves
+
+    missing = [str(d) for d in run_dirs if not (d / "config.json").is_file() or not (d / "metrics.csv").is_file()]
+    if missing:
+        raise fail(f"not run folders (no config.json and metrics.csv): {', '.join(missing)}")
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise fail("plotting needs matplotlib: pip install -e '.[plot]'") from None
+    curves = load_curves(run_dirs)
+    if not title:
+        title = json.loads((run_dirs[0] / "config.json").read_text())["env_id"]
+    plot_curves(curves, title, out)
+    for curve in curves:
+        typer.echo(
+            f"{curve.label:<28} {curve.seeds} seeds, final {curve.mean[-1]:.2f} +- {curve.standard_error[-1]:.2f} "
+            f"at {int(curve.env_steps[-1]):,d} env steps"
+        )
+    typer.echo(f"wrote {out}")
