@@ -82,6 +82,9 @@ class CurriculumConfig:
     bandwidth: float = 0.1
     """Gaussian KDE bandwidth on standardized goals."""
     refit_every_episodes: int = 20
+    achieved_goals_per_episode: int = 10
+    """Evenly spaced achieved goals of each episode (first and last included) added to the achieved-goal buffer,
+    so that its 1000 goals span about 100 episodes instead of the last 20 (services/curriculum/strategy.py)."""
     augmented_transitions: int = 128
     """Transitions per update relabeled with goals from B_ag u B_aug (transition augmentation)."""
     goal_exploration: bool = True
@@ -174,6 +177,7 @@ class RunConfig:
         _positive_int("curriculum.augmented_goals", cur.augmented_goals)
         _positive_int("curriculum.exploration_goals", cur.exploration_goals)
         _positive_int("curriculum.refit_every_episodes", cur.refit_every_episodes)
+        _positive_int("curriculum.achieved_goals_per_episode", cur.achieved_goals_per_episode)
         _positive_int("curriculum.augmented_transitions", cur.augmented_transitions)
         _positive("curriculum.bandwidth", cur.bandwidth)
         if not (math.isfinite(cur.augmentation_radius) and 0.0 <= cur.augmentation_radius <= spec.distance_threshold):

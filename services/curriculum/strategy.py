@@ -65,16 +65,15 @@ class DensityCurriculum:
         task: TaskSpec,
         alpha: float,
         seed: int,
-        achieved_goals_per_episode: int = 10,
         min_goals_to_fit: int = 10,
     ) -> None:
-        if achieved_goals_per_episode < 1 or min_goals_to_fit < 1:
-            raise ValueError("achieved_goals_per_episode and min_goals_to_fit must be >= 1")
+        if min_goals_to_fit < 1:
+            raise ValueError("min_goals_to_fit must be >= 1")
         explore_ratio(alpha, 0.0)  # refuses an alpha outside [0, 1] now rather than at the first state()
         self.config = config
         self.task = task
         self.alpha = alpha
-        self.achieved_goals_per_episode = achieved_goals_per_episode
+        self.achieved_goals_per_episode = config.achieved_goals_per_episode
         self.min_goals_to_fit = min_goals_to_fit
         self.rng = seeding.curriculum_rng(seed)
         self.achieved_goal_buffer = GoalBuffer(config.achieved_buffer_size, task.goal_dim)
