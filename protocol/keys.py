@@ -5,7 +5,7 @@
 | dcrl/<run>/episodes/<actor_id>             | episode         | each actor           | learner, curriculum  |
 | dcrl/<run>/policy                          | policy          | learner              | actors               |
 | dcrl/<run>/curriculum                      | curriculum      | curriculum           | actors, learner      |
-| dcrl/<run>/test_results                    | test_result     | evaluator            | curriculum           |
+| dcrl/<run>/test_results                    | test_result     | learner (evaluation) | curriculum           |
 | dcrl/<run>/status/<service>/<instance>     | status          | every service        | launcher, monitors   |
 | dcrl/<run>/metrics/<service>/<instance>    | metrics         | every service        | launcher, loggers    |
 | dcrl/<run>/presence/<service>/<instance>   | liveliness token| every service        | liveliness listeners |
@@ -47,7 +47,6 @@ class Service(enum.StrEnum):
     ACTOR = "actor"
     LEARNER = "learner"
     CURRICULUM = "curriculum"
-    EVALUATOR = "evaluator"
     LAUNCHER = "launcher"
 
 
@@ -112,7 +111,7 @@ class Keys:
 
     @property
     def test_results(self) -> str:
-        """Evaluator -> curriculum: test success of the deterministic policy after each epoch."""
+        """Learner -> curriculum: test success of the deterministic policy after each epoch (the learner evaluates)."""
         return f"{self.root}/test_results"
 
     @property
