@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import queue
-import socket
 import statistics
 import time
 
@@ -22,6 +21,7 @@ import msgpack
 
 from dcrl.cli import build_config
 from dcrl.config import RunConfig
+from dcrl.launch import free_loopback_port
 from dcrl.protocol import POLICY_QOS, Keys, declare_publisher, decode_policy, encode_policy
 from dcrl.protocol.session import SessionConfig, open_session
 
@@ -50,12 +50,6 @@ def actor_side(config: RunConfig, port: int, index: int, ready: multiprocessing.
                 return
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="FetchPush-v4")
@@ -72,7 +66,7 @@ def main() -> None:
     torch.set_num_threads(1)
     config = build_config(None, {"env_id": args.env})
     learner = Learner(config, make_reward_function(args.env))
-    port = free_port()
+    port = free_loopback_port()
     keys = Keys("latency")
     context = multiprocessing.get_context("spawn")
     readies = [context.Event() for _ in range(args.actors)]

@@ -16,6 +16,7 @@ from pathlib import Path
 import zenoh
 
 from dcrl.config import RunConfig
+from dcrl.launch import free_loopback_port
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig, open_session
 
@@ -30,12 +31,6 @@ def children(pid: int) -> list[int]:
         except (OSError, IndexError, ValueError):
             continue
     return found
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def port_is_bound(port: int) -> bool:
@@ -59,7 +54,7 @@ class Services:
     folder: Path
     run: str = "test"
     router: bool = False
-    port: int = field(default_factory=free_port)
+    port: int = field(default_factory=free_loopback_port)
     processes: dict[str, subprocess.Popen] = field(default_factory=dict)
 
     @property

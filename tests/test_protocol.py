@@ -27,6 +27,7 @@ from dcrl import data
 from dcrl.data import CurriculumState, Episode, NormalizerStats, PolicySnapshot
 from dcrl.envs import TASKS, TaskSpec
 from dcrl.errors import ConfigError
+from dcrl.launch import free_loopback_port
 from dcrl.protocol import (
     EPISODE_QOS,
     SCHEMA_VERSION,
@@ -858,14 +859,8 @@ def test_bad_session_settings() -> None:
 # ------------------------------------------------------------------------------------------------ real zenoh
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def test_episode_over_zenoh_between_two_peer_sessions() -> None:
-    keys, config = Keys("protocol-test"), SessionConfig(loopback_port=free_port())
+    keys, config = Keys("protocol-test"), SessionConfig(loopback_port=free_loopback_port())
     received: queue.Queue[bytes] = queue.Queue(maxsize=16)
     learner = open_session(config)
     try:
@@ -911,7 +906,7 @@ _NODE = textwrap.dedent(
 def test_default_config_meshes_processes_on_loopback_and_survives_the_rendezvous_holder() -> None:
     """The documented default, in real processes: n0 starts first and holds the rendezvous port, n1 and n2 connect to
     it and find each other by gossip; after n0 exits, n3 takes the port over and n1, n2 reconnect to it."""
-    port = free_port()
+    port = free_loopback_port()
     plan = [("n0", 0.0, 1.2), ("n1", 0.4, 5.0), ("n2", 0.8, 5.0), ("n3", 2.6, 2.5)]  # name, start, seconds open
     started = time.monotonic()
     nodes = []
