@@ -1,4 +1,4 @@
-.PHONY: install demo test test-slow lint bench
+.PHONY: install demo test test-slow lint
 install:
 	bash scripts/install.sh
 demo:
