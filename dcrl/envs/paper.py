@@ -150,8 +150,46 @@ class Box:
         return bool(np.all(np.abs(np.asarray(center) - self.center) < self.half_size + np.asarray(half_size)))
 
 
-class _SceneFetchEnv(MujocoFetchEnv):
+class _SceneFetchEnv(MujocoFetchEnv, EzPickle):
     """A gymnasium-robotics MuJoCo Fetch env whose scene is one of this package's XML files (see `load_scene`)."""
+
+    def __init__(
+        self,
+        scene: str,
+        camera: dict,
+        initial_qpos: dict,
+        block_gripper: bool,
+        gripper_extra_height: float,
+        target_in_the_air: bool,
+        target_offset: float | np.ndarray,
+        obj_range: float,
+        target_range: float,
+        reward_type: str,
+        render_mode: str | None,
+        width: int,
+        height: int,
+    ) -> None:
+        MujocoFetchEnv.__init__(
+            self,
+            default_camera_config=camera,
+            model_path=str(ASSETS_DIR / scene),
+            initial_qpos=initial_qpos,
+            n_substeps=N_SUBSTEPS,
+            has_object=True,
+            block_gripper=block_gripper,
+            gripper_extra_height=gripper_extra_height,
+            target_in_the_air=target_in_the_air,
+            target_offset=target_offset,
+            obj_range=obj_range,
+            target_range=target_range,
+            distance_threshold=DISTANCE_THRESHOLD,
+            reward_type=reward_type,
+            render_mode=render_mode,
+            width=width,
+            height=height,
+        )
+        # Pickling rebuilds the task from its own constructor's arguments, which are these four for every task.
+        EzPickle.__init__(self, reward_type=reward_type, render_mode=render_mode, width=width, height=height)
 
     # Set by BaseRobotEnv: the joint -> qpos dict passed in, replaced by the full qpos once the scene is set up.
     initial_qpos: dict[str, float | list[float]] | np.ndarray
@@ -197,7 +235,7 @@ class _SceneFetchEnv(MujocoFetchEnv):
         self._step_callback()
 
 
-class FetchPushObstacleEnv(_SceneFetchEnv, EzPickle):
+class FetchPushObstacleEnv(_SceneFetchEnv):
     """FetchPush with two walls across the table at x = 1.25 and a 12 cm gap between them (y 0.69 to 0.81).
 
     The gripper is blocked closed (a push task). The block starts on the gripper's side (x > 1.25), at least 0.1 m
@@ -212,26 +250,21 @@ class FetchPushObstacleEnv(_SceneFetchEnv, EzPickle):
         width: int = RENDER_SIZE,
         height: int = RENDER_SIZE,
     ) -> None:
-        MujocoFetchEnv.__init__(
-            self,
-            default_camera_config=PUSH_OBSTACLE_CAMERA,
-            model_path=str(ASSETS_DIR / "push_obstacle.xml"),
+        super().__init__(
+            scene="push_obstacle.xml",
+            camera=PUSH_OBSTACLE_CAMERA,
             initial_qpos={**_ROBOT_BASE_QPOS, "object0:joint": [1.45, 1.0, 0.425, *_IDENTITY_QUAT]},
-            n_substeps=N_SUBSTEPS,
-            has_object=True,
             block_gripper=True,
             gripper_extra_height=0.0,
             target_in_the_air=False,
             target_offset=0.0,
             obj_range=_OBJECT_RANGE,
             target_range=_OBJECT_RANGE,
-            distance_threshold=DISTANCE_THRESHOLD,
             reward_type=reward_type,
             render_mode=render_mode,
             width=width,
             height=height,
         )
-        EzPickle.__init__(self, reward_type=reward_type, render_mode=render_mode, width=width, height=height)
         self.obstacles: tuple[Box, ...] = (Box.of_geom(self.model, "wall0"), Box.of_geom(self.model, "wall1"))
         self.object_half_size = self._object_half_size()
         wall = self.obstacles[0]
@@ -281,7 +314,7 @@ class FetchPnPInAirEnv(MujocoFetchPickAndPlaceEnv):
         return goal
 
 
-class FetchPnPObstacleEnv(_SceneFetchEnv, EzPickle):
+class FetchPnPObstacleEnv(_SceneFetchEnv):
     """FetchPickAndPlace with a 10 cm-high wall across the table at y = 0.8, between the block and the goals.
 
     The block starts on the near side (y at most 0.74), at least 0.1 m from the gripper; goals lie beyond the wall
@@ -295,26 +328,21 @@ class FetchPnPObstacleEnv(_SceneFetchEnv, EzPickle):
         width: int = RENDER_SIZE,
         height: int = RENDER_SIZE,
     ) -> None:
-        MujocoFetchEnv.__init__(
-            self,
-            default_camera_config=PNP_OBSTACLE_CAMERA,
-            model_path=str(ASSETS_DIR / "pick_and_place_obstacle.xml"),
+        super().__init__(
+            scene="pick_and_place_obstacle.xml",
+            camera=PNP_OBSTACLE_CAMERA,
             initial_qpos={**_ROBOT_BASE_QPOS, "object0:joint": [1.3, 0.65, 0.425, *_IDENTITY_QUAT]},
-            n_substeps=N_SUBSTEPS,
-            has_object=True,
             block_gripper=False,
             gripper_extra_height=0.2,
             target_in_the_air=True,
             target_offset=0.0,
             obj_range=_OBJECT_RANGE,
             target_range=_OBJECT_RANGE,
-            distance_threshold=DISTANCE_THRESHOLD,
             reward_type=reward_type,
             render_mode=render_mode,
             width=width,
             height=height,
         )
-        EzPickle.__init__(self, reward_type=reward_type, render_mode=render_mode, width=width, height=height)
         self.obstacles: tuple[Box, ...] = (Box.of_geom(self.model, "wall0"),)
         self.object_half_size = self._object_half_size()
         self._wall_y = float(self.obstacles[0].center[1])
@@ -335,7 +363,7 @@ class FetchPnPObstacleEnv(_SceneFetchEnv, EzPickle):
         return np.array([x, y, z])
 
 
-class FetchThrowBallEnv(_SceneFetchEnv, EzPickle):
+class FetchThrowBallEnv(_SceneFetchEnv):
     """A Fetch arm holding a rubber ball above a large table; the goals lie on the table beyond the arm's reach.
 
     Built once, at construction: open the gripper, put the ball on the table between the fingers, close them and
@@ -350,31 +378,26 @@ class FetchThrowBallEnv(_SceneFetchEnv, EzPickle):
         width: int = RENDER_SIZE,
         height: int = RENDER_SIZE,
     ) -> None:
-        MujocoFetchEnv.__init__(
-            self,
-            default_camera_config=THROW_CAMERA,
-            model_path=str(ASSETS_DIR / "throw_ball.xml"),
+        super().__init__(
+            scene="throw_ball.xml",
+            camera=THROW_CAMERA,
             # The ball rests on the far corner of the table until _env_setup puts it in the gripper.
             initial_qpos={
                 **_ROBOT_BASE_QPOS,
                 "robot0:slide0": THROW_BASE_SLIDE0,
                 "object0:joint": [1.7, 1.1, 0.43, *_IDENTITY_QUAT],
             },
-            n_substeps=N_SUBSTEPS,
-            has_object=True,
             block_gripper=False,
             gripper_extra_height=0.0,
             target_in_the_air=False,
             target_offset=np.array(THROW_TARGET_OFFSET),
             obj_range=0.0,
             target_range=THROW_TARGET_RANGE,
-            distance_threshold=DISTANCE_THRESHOLD,
             reward_type=reward_type,
             render_mode=render_mode,
             width=width,
             height=height,
         )
-        EzPickle.__init__(self, reward_type=reward_type, render_mode=render_mode, width=width, height=height)
 
     def _env_setup(self, initial_qpos: dict[str, float | list[float]]) -> None:
         # The standard Fetch setup: the gripper moves to its start (at the ball's height: gripper_extra_height 0),
