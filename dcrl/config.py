@@ -34,6 +34,13 @@ class Ranking(enum.StrEnum):
     DENSITY = "density"  # Ours_D: desired-goal density, Eq. 5
 
 
+class BandwidthRule(enum.StrEnum):
+    """A rule of thumb for the KDE bandwidth, resolved at each refit from the number and dimension of the goals."""
+
+    SCOTT = "scott"  # n^(-1/(d+4))
+    SILVERMAN = "silverman"  # (n (d+2) / 4)^(-1/(d+4))
+
+
 @dataclass(frozen=True)
 class DDPGConfig:
     hidden_size: int = 256
@@ -79,8 +86,11 @@ class CurriculumConfig:
     """Top-ranked goals of B_ag u B_aug kept as exploration goals."""
     augmentation_radius: float = 0.03
     """Delta (metres); must not exceed the task's success threshold delta."""
-    bandwidth: float = 0.1
-    """Gaussian KDE bandwidth on standardized goals."""
+    bandwidth: float | BandwidthRule = BandwidthRule.SCOTT
+    """Gaussian KDE bandwidth on z-scored goals: a number > 0, or a rule of thumb (`BandwidthRule`) resolved at each
+    refit from the number of goals and the dimensions they spread over. Scott's rule (about 0.32 for 1000 goals on
+    a table) ranks the edge of the desired distribution first; 0.1 is so narrow that KDE noise ranks interior goals
+    alongside it (benchmarks/ranking_bandwidth.py, docs/results.md)."""
     refit_every_episodes: int = 20
     achieved_goals_per_episode: int = 10
     """Evenly spaced achieved goals of each episode (first and last included) added to the achieved-goal buffer,
@@ -179,7 +189,7 @@ class RunConfig:
         _positive_int("curriculum.refit_every_episodes", cur.refit_every_episodes)
         _positive_int("curriculum.achieved_goals_per_episode", cur.achieved_goals_per_episode)
         _positive_int("curriculum.augmented_transitions", cur.augmented_transitions)
-        _positive("curriculum.bandwidth", cur.bandwidth)
+        _bandwidth("curriculum.bandwidth", cur.bandwidth)
         if not (math.isfinite(cur.augmentation_radius) and 0.0 <= cur.augmentation_radius <= spec.distance_threshold):
             raise ConfigError(
                 f"curriculum.augmentation_radius = {cur.augmentation_radius}; allowed: 0 <= Delta <= delta = "
@@ -217,6 +227,15 @@ def _positive_int(name: str, value: int) -> None:
 def _positive(name: str, value: float) -> None:
     if not (math.isfinite(value) and value > 0):
         raise ConfigError(f"{name} = {value!r}; allowed: a finite number > 0")
+
+
+def _bandwidth(name: str, value: float | BandwidthRule) -> None:
+    allowed = f"a finite number > 0 or one of {', '.join(repr(r.value) for r in BandwidthRule)}"
+    if isinstance(value, str):
+        if value not in set(BandwidthRule):
+            raise ConfigError(f"{name} = {value!r}; allowed: {allowed}")
+    elif isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} = {value!r}; allowed: {allowed}")
 
 
 def _non_negative(name: str, value: float) -> None:
@@ -264,6 +283,15 @@ def _coerce(hint: Any, raw: Any, name: str) -> Any:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         options = [a for a in typing.get_args(hint) if a is not type(None)]
+        enums = [a for a in options if isinstance(a, type) and issubclass(a, enum.Enum)]
+        if isinstance(raw, str) and enums and len(options) > 1:
+            # A name (such as a bandwidth rule) goes to the union's enum, a number to its number type.
+            try:
+                return enums[0](raw)
+            except ValueError:
+                others = " or ".join(a.__name__ for a in options if a not in enums)
+                values = ", ".join(repr(m.value) for m in enums[0])
+                raise ConfigError(f"{name} = {raw!r}; allowed: a {others} or one of {values}") from None
         return None if raw is None else _coerce(options[0], raw, name)
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return _from_plain(hint, raw, name + ".")

@@ -9,9 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from dcrl.config import CurriculumConfig, Ranking, RunConfig, Strategy
+from dcrl.config import BandwidthRule, CurriculumConfig, Ranking, RunConfig, Strategy
 from dcrl.data import Episode
 from dcrl.envs import task_spec
+from dcrl.errors import ConfigError
 from dcrl.services.curriculum import (
     DensityCurriculum,
     GoalBuffer,
@@ -29,6 +30,7 @@ from dcrl.services.curriculum import (
     sample_achieved_goals,
     top_exploration_goals,
 )
+from dcrl.services.curriculum.density import rule_of_thumb_bandwidth
 
 PUSH = task_spec("FetchPush-v4")
 TABLE_CENTRE = np.array([1.34, 0.75, 0.42489222])
@@ -230,6 +232,53 @@ def test_entropy_ranking_on_a_fitted_desired_distribution():
     np.testing.assert_array_equal(top(Ranking.ENTROPY, k=3)[2], far)
     np.testing.assert_array_equal(top(Ranking.DENSITY, k=3), [centre, edge, far])
     assert top(Ranking.DENSITY, k=10).shape == (3, 3)  # fewer candidates than k: all of them
+
+
+def test_entropy_ranking_at_the_default_bandwidth_puts_the_edge_of_a_square_first():
+    # Section IV.B: Ours_E ranks "goals at the boundary of the desired distribution" first, neither the dense
+    # interior nor the far outside. 1000 desired goals uniform on [-1, 1]^2, 384 candidates (|B_ag u B_aug|) uniform
+    # on [-2, 2]^2: 20% of them lie in the edge band 0.8 <= max|g| <= 1.2 and 6% deep inside (max|g| < 0.5). At
+    # bandwidth 0.1 KDE noise gives interior goals p near 1/e: about 43% of the top 100 were in the edge band and
+    # 23% deep inside (benchmarks/ranking_bandwidth.py).
+    bandwidth = CurriculumConfig().bandwidth
+    radius = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        desired, candidates = rng.uniform(-1, 1, (1000, 2)), rng.uniform(-2, 2, (384, 2))
+        model = GoalDensityModel(bandwidth)
+        model.fit(desired)
+        top = rank_by_entropy(model.density(candidates), model.peak_density)[:100]
+        radius.append(np.abs(candidates[top]).max(axis=1))
+    r = np.concatenate(radius)
+    assert ((r >= 0.8) & (r <= 1.2)).mean() >= 0.6  # most at the edge (the band holds 77 of the 384)
+    assert (r < 0.5).mean() <= 0.1  # few deep inside
+    assert r.max() < 1.5  # none far outside
+
+
+def test_bandwidth_rules_of_thumb_by_hand():
+    assert rule_of_thumb_bandwidth(BandwidthRule.SCOTT, 1000, 2) == pytest.approx(1000 ** (-1 / 6))
+    assert rule_of_thumb_bandwidth(BandwidthRule.SILVERMAN, 1000, 3) == pytest.approx(1250 ** (-1 / 7))
+    # d counts the dimensions the goals spread over: a constant table height is not one of them.
+    rng = np.random.default_rng(0)
+    on_table = np.column_stack([rng.uniform(-1, 1, (1000, 2)), np.full(1000, 0.42)])
+    model = GoalDensityModel("scott", min_std=0.05)
+    model.fit(on_table)
+    assert model.fitted_bandwidth == pytest.approx(1000 ** (-1 / 6))
+    model.fit(on_table[:64])
+    assert model.fitted_bandwidth == pytest.approx(64 ** (-1 / 6))  # resolved anew at each fit
+    with pytest.raises(ValueError, match="scott, silverman"):
+        GoalDensityModel("cv")
+
+
+def test_config_bandwidth_is_a_number_or_a_rule_name():
+    assert RunConfig().to_dict()["curriculum"]["bandwidth"] == "scott"
+    for value in (0.25, "silverman"):
+        config = RunConfig.from_dict({"curriculum": {"bandwidth": value}})
+        config.validate()
+        assert RunConfig.from_dict(config.to_dict()) == config
+    for value in ("cv", -0.1, 0.0):
+        with pytest.raises(ConfigError, match="curriculum.bandwidth.*'scott', 'silverman'"):
+            RunConfig.from_dict({"curriculum": {"bandwidth": value}}).validate()
 
 
 # --- epsilon ----------------------------------------------------------------------------------------------------
