@@ -92,6 +92,10 @@ class CurriculumConfig:
     a table) ranks the edge of the desired distribution first; 0.1 is so narrow that KDE noise ranks interior goals
     alongside it (benchmarks/ranking_bandwidth.py, docs/results.md)."""
     refit_every_episodes: int = 20
+    test_success_window: int = 160
+    """Test episodes p_s is measured on for epsilon (Section IV.C): the latest this many, across test results. 160
+    is the paper's test episodes per epoch: one epoch of the paper preset, 16 epochs of 10 (TestSuccessWindow in
+    services/curriculum/success.py says why)."""
     achieved_goals_per_episode: int = 10
     """Evenly spaced achieved goals of each episode (first and last included) added to the achieved-goal buffer,
     so that its 1000 goals span about 100 episodes instead of the last 20 (services/curriculum/strategy.py)."""
@@ -187,6 +191,7 @@ class RunConfig:
         _positive_int("curriculum.augmented_goals", cur.augmented_goals)
         _positive_int("curriculum.exploration_goals", cur.exploration_goals)
         _positive_int("curriculum.refit_every_episodes", cur.refit_every_episodes)
+        _positive_int("curriculum.test_success_window", cur.test_success_window)
         _positive_int("curriculum.achieved_goals_per_episode", cur.achieved_goals_per_episode)
         _positive_int("curriculum.augmented_transitions", cur.augmented_transitions)
         _bandwidth("curriculum.bandwidth", cur.bandwidth)

@@ -93,7 +93,7 @@ class SerialTrainer:
 
     def evaluate(self) -> float:
         self.test_success = evaluate(self.eval_env, self.policy, self.config.schedule.eval_episodes, self.eval_rng)
-        self.strategy.observe_test_success(self.test_success)
+        self.strategy.observe_test_success(self.test_success, self.config.schedule.eval_episodes)
         self.curriculum = self.strategy.state()
         return self.test_success
 

@@ -1,6 +1,7 @@
 """The curriculum core: goal buffers, KDE densities, Eq. 2-6, goal augmentation, epsilon and the goal strategies."""
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -19,6 +20,7 @@ from dcrl.services.curriculum import (
     GoalDensityModel,
     GoalStrategy,
     NoCurriculum,
+    TestSuccessWindow,
     achieved_goal_sample_probability,
     augment_goals,
     element_wise_entropy,
@@ -358,14 +360,58 @@ def test_a_fit_publishes_exploration_goals_from_b_ag_and_b_aug():
     assert rows_in(state.augmentation_goals[:256], strategy.achieved_goal_buffer.goals()).all()  # B_ag
 
 
-def test_epsilon_follows_the_last_test_success():
+def test_epsilon_follows_the_test_success_over_the_window():
     strategy = curriculum()
-    strategy.observe_test_success(0.5)
+    assert strategy.config.test_success_window == 160  # the paper's test episodes per epoch
+    strategy.observe_test_success(0.5, 10)
     state = strategy.state()
     assert state.test_success == 0.5
     assert state.epsilon == pytest.approx(0.5 * math.exp(-1))
+    # 10 more episodes, all successful: p_s over the 20 seen is 0.75, not the latest 1.0.
+    strategy.observe_test_success(1.0, 10)
+    assert strategy.state().test_success == pytest.approx(0.75)
+    assert strategy.state().epsilon == pytest.approx(0.5 * math.exp(-1.5))
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        strategy.observe_test_success(float("nan"))
+        strategy.observe_test_success(float("nan"), 10)
+    with pytest.raises(ValueError, match="episodes >= 1"):
+        strategy.observe_test_success(0.5, 0)
+
+
+def test_test_success_window_by_hand():
+    window = TestSuccessWindow(100)
+    assert window.success_rate() == 0.0 and len(window) == 0  # no test yet: epsilon = alpha
+    window.add(0.0, 60)
+    window.add(1.0, 30)
+    assert window.success_rate() == pytest.approx(30 / 90) and len(window) == 90  # fewer than 100 seen: all
+    # 120 seen: the latest 100 are 10 of the first result (0 successes), all 30 + 30 of the later ones.
+    window.add(0.5, 30)
+    assert window.success_rate() == pytest.approx((0.0 * 10 + 1.0 * 30 + 0.5 * 30) / 100)
+    assert len(window) == 100
+    # The first result no longer reaches into the window once the newer ones fill it: dropped.
+    window.add(0.25, 40)
+    assert [episodes for _, episodes in window.state_dict()["results"]] == [30, 30, 40]
+    assert window.success_rate() == pytest.approx((30 * 1.0 + 30 * 0.5 + 40 * 0.25) / 100)
+    # One result larger than the window: only its rate counts.
+    window.add(0.9, 160)
+    assert window.success_rate() == pytest.approx(0.9)
+    assert window.state_dict()["results"] == [[0.9, 160]]
+
+
+def test_test_success_window_damps_noise_and_resumes_from_plain_data():
+    rng = np.random.default_rng(0)
+    window, rates = TestSuccessWindow(160), []
+    for _ in range(200):  # epochs of 10 test episodes at a true success of 0.5
+        window.add(float(rng.binomial(10, 0.5)) / 10, 10)
+        rates.append(window.success_rate())
+    steady = np.array(rates[16:])
+    assert steady.std() < 0.06  # a 10-episode rate has std 0.16; 160 episodes about 0.04
+    restored = TestSuccessWindow(160)
+    restored.load_state_dict(json.loads(json.dumps(window.state_dict())))
+    assert restored.success_rate() == window.success_rate() and len(restored) == len(window) == 160
+    with pytest.raises(ValueError, match="160 episodes"):
+        TestSuccessWindow(100).load_state_dict(window.state_dict())
+    with pytest.raises(ValueError, match=">= 1"):
+        TestSuccessWindow(0)
 
 
 def test_goal_exploration_off_gives_epsilon_zero():
@@ -443,7 +489,7 @@ def test_no_curriculum_publishes_nothing():
     rng = np.random.default_rng(11)
     for _ in range(30):
         strategy.observe_episode(push_episode(rng))
-    strategy.observe_test_success(0.25)
+    strategy.observe_test_success(0.25, 10)
     state = strategy.state()
     assert (state.version, state.epsilon, state.test_success) == (0, 0.0, 0.25)
     assert state.exploration_goals.shape == (0, 3) and state.augmentation_goals.shape == (0, 3)

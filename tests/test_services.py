@@ -118,15 +118,12 @@ def test_test_success_reaches_the_curriculum_and_moves_epsilon(peer):
             "curriculum", "epsilon"
         ) == pytest.approx(ALPHA * math.exp(-2 * rate))
 
-    # Either the learner's own result or a newer one: a result must move epsilon as the formula says.
-    latest = first
-    while not inbox.empty():
-        latest = decode_test_result(inbox.get()[1])
-    monitor.wait_for("epsilon from the learner's test result", lambda: epsilon_follows(latest.success_rate), 30)
-    # A result of 0.5 moves epsilon to alpha * e^-1, whatever the learner measured before. The learner's next own
-    # result may land in between and move it again; then try once more.
+    # p_s is the success over the latest test_success_window test episodes (the learner's results hold 3 each), so
+    # a result of 0.5 over a whole window moves epsilon to alpha * e^-1, whatever the learner measured before. The
+    # learner's next own result may land in between and move it again; then try once more.
+    window = CurriculumConfig().test_success_window
     for _attempt in range(3):
-        monitor.session.put(services.keys.test_results, encode_test_result(data.TestResult(10, 0.5, 10, 1)))
+        monitor.session.put(services.keys.test_results, encode_test_result(data.TestResult(10, 0.5, window, 1)))
         try:
             monitor.wait_for("epsilon = alpha * exp(-1)", lambda: epsilon_follows(0.5), 5)
             break

@@ -15,6 +15,7 @@ from .selection import (
     top_exploration_goals,
 )
 from .strategy import DensityCurriculum, GoalStrategy, NoCurriculum, make_goal_strategy
+from .success import TestSuccessWindow
 
 __all__ = [
     "DensityCurriculum",
@@ -22,6 +23,7 @@ __all__ = [
     "GoalDensityModel",
     "GoalStrategy",
     "NoCurriculum",
+    "TestSuccessWindow",
     "achieved_goal_sample_probability",
     "augment_goals",
     "desired_goal_probability",

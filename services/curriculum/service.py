@@ -52,7 +52,7 @@ class CurriculumService:
         while message is not None:
             result = self.runtime.rejections.decode(decode_test_result, message)
             if result is not None:
-                self.strategy.observe_test_success(result.success_rate)
+                self.strategy.observe_test_success(result.success_rate, result.episodes)
                 log.info("test success %.2f at %d env steps", result.success_rate, result.env_steps)
             message = self.test_results.get_nowait()
         self.publish_if_changed()

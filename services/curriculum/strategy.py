@@ -24,6 +24,7 @@ from .selection import (
     sample_achieved_goals,
     top_exploration_goals,
 )
+from .success import TestSuccessWindow
 
 
 @runtime_checkable
@@ -32,8 +33,8 @@ class GoalStrategy(Protocol):
         """Take in one finished training episode."""
         ...
 
-    def observe_test_success(self, success_rate: float) -> None:
-        """Take in the latest test success rate p_s on the task's own goals."""
+    def observe_test_success(self, success_rate: float, episodes: int) -> None:
+        """Take in one test result: the success rate on the task's own goals over `episodes` test episodes."""
         ...
 
     def state(self) -> CurriculumState:
@@ -85,6 +86,8 @@ class DensityCurriculum:
         self.achieved_model = GoalDensityModel(config.bandwidth, min_std=task.distance_threshold)
         self.desired_model = GoalDensityModel(config.bandwidth, min_std=task.distance_threshold)
         self.version = 0
+        # p_s of epsilon: the success over the latest `test_success_window` test episodes, not the latest result.
+        self.test_success_window = TestSuccessWindow(config.test_success_window)
         self.test_success = 0.0  # no test yet: the agent is taken to fail every task goal, so epsilon = alpha
         self.episodes_since_fit = 0
         self.selected_goals = _no_goals(task.goal_dim)  # B_ag
@@ -102,8 +105,9 @@ class DensityCurriculum:
         if due and self._enough_goals():
             self.refit()
 
-    def observe_test_success(self, success_rate: float) -> None:
-        self.test_success = _check_success_rate(success_rate)
+    def observe_test_success(self, success_rate: float, episodes: int) -> None:
+        self.test_success_window.add(_check_success_rate(success_rate), episodes)
+        self.test_success = self.test_success_window.success_rate()
 
     def state(self) -> CurriculumState:
         config = self.config
@@ -178,7 +182,10 @@ class NoCurriculum:
     def observe_episode(self, episode: Episode) -> None:
         """HER needs nothing from the curriculum, so an episode changes nothing here."""
 
-    def observe_test_success(self, success_rate: float) -> None:
+    def observe_test_success(self, success_rate: float, episodes: int) -> None:
+        """HER has no epsilon: p_s is only reported, as the latest result's rate."""
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ValueError(f"a test result needs an integer number of episodes >= 1, got {episodes!r}")
         self.test_success = _check_success_rate(success_rate)
 
     def state(self) -> CurriculumState:
