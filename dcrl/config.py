@@ -88,7 +88,7 @@ class CurriculumConfig:
     """Delta (metres); must not exceed the task's success threshold delta."""
     bandwidth: float | BandwidthRule = BandwidthRule.SCOTT
     """Gaussian KDE bandwidth on z-scored goals: a number > 0, or a rule of thumb (`BandwidthRule`) resolved at each
-    refit from the number of goals and the dimensions they spread over. Scott's rule (about 0.32 for 1000 goals on
+    refit from the number of goals and the dimensions they spread over. Scott's rule (0.25-0.32 for 1000 goals on
     a table) ranks the edge of the desired distribution first; 0.1 is so narrow that KDE noise ranks interior goals
     alongside it (benchmarks/ranking_bandwidth.py, docs/results.md)."""
     refit_every_episodes: int = 20

@@ -105,7 +105,9 @@ def augment_goals(selected: np.ndarray, n: int, radius: float, table_top: bool, 
 # 0 far outside (p -> 0) and is largest where the density has fallen to 1/e of its peak: the edge of the desired
 # distribution, which is what the paper says the ranking prefers ("high priority on goals at the boundary of the
 # desired distribution, and ignore the ones with extremely low density ... and high density"). It is independent of
-# the KDE's scale: multiplying every density and the peak by the same factor leaves the ranking unchanged.
+# the KDE's scale: multiplying every density and the peak by the same factor leaves the ranking unchanged. It needs
+# a bandwidth wide enough to smooth the KDE's noise, or noisy interior goals fall near 1/e too: hence Scott's rule
+# by default (curriculum.bandwidth; benchmarks/ranking_bandwidth.py).
 
 
 def desired_goal_probability(density: np.ndarray, peak_density: float) -> np.ndarray:

@@ -12,11 +12,11 @@ class TestSuccessWindow:
 
     Why a window. The paper measures p_s on 160 test episodes per epoch; a run that tests on 10 episodes per epoch
     would otherwise set epsilon from 10 coin flips: at p_s = 0.5 their standard error is 0.16, which moves
-    epsilon = alpha exp(-2 p_s) by a factor of exp(+-0.32), about +-38%, from one epoch to the next on noise
-    alone. Over 160 episodes the standard error is at most 0.04 (epsilon within about +-8%). The window counts
-    episodes, not results, so a run that tests on 160 episodes an epoch (the paper's) gets exactly the latest
-    epoch's rate, and one that tests on 10 gets the latest 16 epochs'. The price is lag: p_s trails a rising
-    success curve by half a window, and so epsilon stays a little higher for a little longer.
+    epsilon = alpha exp(-2 p_s) by a factor of exp(+-0.32), between 0.73x and 1.38x, from one epoch to the next on
+    noise alone. Over 160 episodes the standard error is at most 0.04 (a factor between 0.92x and 1.08x). The
+    window counts episodes, not results, so a run that tests on 160 episodes an epoch (the paper's) gets exactly
+    the latest epoch's rate, and one that tests on 10 gets the latest 16 epochs'. The price is lag: p_s trails a
+    rising success curve by half a window, and so epsilon stays a little higher for a little longer.
 
     Each result stands for `episodes` test episodes with `success_rate` of them successful. The window is the
     newest results whose episodes add up to `episodes`; the oldest of them counts only with the episodes that fall
