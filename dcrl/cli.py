@@ -56,7 +56,7 @@ def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
-def build_config(config_file: Path | None, overrides: dict[str, Any]) -> RunConfig:
+def build_config(config_file: Path | None, overrides: dict[str, Any], serial: bool = False) -> RunConfig:
     """Defaults, then the file, then the flags (only those given); validated."""
     data = RunConfig().to_dict()
     if config_file is not None:
@@ -66,7 +66,7 @@ def build_config(config_file: Path | None, overrides: dict[str, Any]) -> RunConf
         if isinstance(values, dict):
             flags[section] = {key: value for key, value in values.items() if value is not None}
     config = RunConfig.from_dict(_merge(data, flags))
-    return config.resolved()
+    return config.resolved(serial=serial)
 
 
 def fail(message: str) -> typer.Exit:
@@ -102,6 +102,7 @@ def train(
     batch_size: Annotated[int | None, typer.Option(help="Replay transitions per update.")] = None,
     run_dir: Annotated[Path | None, typer.Option(help="Run folder; default under runs/.")] = None,
     serial: Annotated[bool, typer.Option("--serial", help="All components in one process, no Zenoh.")] = False,
+    device: Annotated[str | None, typer.Option(help="Learner's device: auto, cpu or cuda [default: auto].")] = None,
 ) -> None:
     """Train on this machine: curriculum, learner and actors, with live progress and a run folder."""
     try:
@@ -111,6 +112,7 @@ def train(
                 "env_id": env,
                 "seed": seed,
                 "run_dir": str(run_dir) if run_dir is not None else None,
+                "device": device,
                 "curriculum": {
                     "strategy": strategy.value if strategy is not None else None,
                     "ranking": ranking.value if ranking is not None else None,
@@ -128,7 +130,9 @@ def train(
                     "samples_per_insert": samples_per_insert,
                 },
             },
+            serial=serial,
         )
+        config.check_device()  # all of this run's services start on this machine, the learner among them
     except ConfigError as error:
         raise fail(str(error)) from None
     if serial:

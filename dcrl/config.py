@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import os
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -145,7 +147,13 @@ class RunConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     run_dir: Path | None = None
     """Where the run folder goes; None means runs/<env>-<strategy>-s<seed>-<time>."""
-    torch_threads: int = 1
+    torch_threads: int | None = None
+    """The learner's intra-op torch threads; None (the default) picks them from the cores this process may use:
+    all of them in a serial run, else those the actor processes leave (cores - n_actors, at least 1).
+    `resolved` writes the number into config.json."""
+    device: str = "auto"
+    """Where the learner trains: cpu, cuda (cuda:N), or auto (cuda when torch sees a GPU, else cpu), resolved into
+    config.json as the concrete device. Actors always act on the CPU."""
 
     @property
     def task(self) -> TaskSpec:
@@ -156,10 +164,35 @@ class RunConfig:
         """The explore ratio in force: the configured one, else the task's default."""
         return self.curriculum.alpha if self.curriculum.alpha is not None else self.task.default_alpha
 
-    def resolved(self) -> RunConfig:
-        """A validated copy with every task-dependent default filled in."""
+    def resolved(self, serial: bool = False) -> RunConfig:
+        """A validated copy with every task- and machine-dependent default filled in.
+
+        `serial`: the whole run is this one process (`dcrl train --serial`), so automatic torch threads take every
+        core; otherwise the actors' processes share the machine with the learner.
+        """
         self.validate()
-        return dataclasses.replace(self, curriculum=dataclasses.replace(self.curriculum, alpha=self.alpha))
+        threads = self.torch_threads
+        if threads is None:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+            threads = cores if serial else max(1, cores - self.actor.n_actors)
+        return dataclasses.replace(
+            self,
+            curriculum=dataclasses.replace(self.curriculum, alpha=self.alpha),
+            torch_threads=threads,
+            device=_resolve_device(self.device),
+        )
+
+    def check_device(self) -> None:
+        """Refuse a CUDA device that this machine lacks; only where the learner runs (actors never need one)."""
+        device = _resolve_device(self.device)
+        if device.startswith("cuda"):
+            import torch
+
+            count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+            index = int(device.partition(":")[2] or 0)
+            if index >= count:
+                have = f"GPUs cuda:0 to cuda:{count - 1}" if count else "no GPU that torch can use"
+                raise ConfigError(f"device = {self.device!r}; this machine has {have}; allowed: auto, cpu")
 
     def validate(self) -> None:
         spec = self.task  # raises ConfigError naming the known ids
@@ -212,7 +245,14 @@ class RunConfig:
         _positive_int("schedule.checkpoint_every_env_steps", sched.checkpoint_every_env_steps)
         if sched.stop_at_test_success is not None:
             _closed_interval("schedule.stop_at_test_success", sched.stop_at_test_success, 0.0, 1.0)
-        _positive_int("torch_threads", self.torch_threads)
+        if self.torch_threads is not None and (
+            isinstance(self.torch_threads, bool) or not isinstance(self.torch_threads, int) or self.torch_threads <= 0
+        ):
+            raise ConfigError(
+                f"torch_threads = {self.torch_threads!r}; allowed: an integer > 0, or leave it out for automatic"
+            )
+        if re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is None:
+            raise ConfigError(f"device = {self.device!r}; allowed: auto, cpu, cuda (or cuda:N for GPU N)")
         if self.seed < 0:
             raise ConfigError(f"seed = {self.seed}; allowed: an integer >= 0")
 
@@ -222,6 +262,15 @@ class RunConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
         return _from_plain(cls, data, "")
+
+
+def _resolve_device(device: str) -> str:
+    """The device that `auto` stands for on this machine (cuda when torch sees a GPU, else cpu); others as given."""
+    if device != "auto":
+        return device
+    import torch  # here, not at the top: the launcher and the config tools need no torch until a learner does
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def _positive_int(name: str, value: int) -> None:

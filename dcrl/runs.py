@@ -61,11 +61,12 @@ class EpochTally:
         self.explorations += int(exploration)
         self.policy_lag += policy_lag
 
-    def add_update(self, critic_loss: float, actor_loss: float, mean_q: float) -> None:
-        self.updates += 1
-        self.critic_loss += critic_loss
-        self.actor_loss += actor_loss
-        self.mean_q += mean_q
+    def add_update(self, critic_loss: float, actor_loss: float, mean_q: float, updates: int = 1) -> None:
+        """Add a block of `updates` updates whose losses and Q have these means (`Learner.update_many`'s result)."""
+        self.updates += updates
+        self.critic_loss += critic_loss * updates
+        self.actor_loss += actor_loss * updates
+        self.mean_q += mean_q * updates
 
     @property
     def mean_policy_lag(self) -> float:

@@ -27,8 +27,9 @@ from dcrl.services.learner import Learner, run_rate_limiter
 
 class SerialTrainer:
     def __init__(self, config: RunConfig, run: RunFolder | None = None) -> None:
-        self.config = config.resolved()
+        self.config = config.resolved(serial=True)
         self.run_folder = run
+        assert self.config.torch_threads is not None  # resolved() chose them
         torch.set_num_threads(self.config.torch_threads)
         task = self.config.task
         self.task = task
@@ -83,11 +84,10 @@ class SerialTrainer:
         """Update until the samples-per-insert ratio is met, then hand the actors the new policy."""
         batch = self.config.ddpg.batch_size
         owed = self.limiter.updates_owed(batch)
-        for _ in range(owed):
-            metrics = self.learner.update()
-            tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q)
-            self.limiter.sample(batch)
         if owed:
+            metrics = self.learner.update_many(owed)
+            tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q, metrics.updates)
+            self.limiter.sample(owed * batch)
             self.snapshot = self.learner.snapshot()
             self.policy = Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg)
 

@@ -7,7 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dcrl.cli import app, build_config
-from dcrl.config import CurriculumConfig, DDPGConfig, Ranking, RunConfig, Strategy
+from dcrl.config import ActorConfig, CurriculumConfig, DDPGConfig, Ranking, RunConfig, Strategy
 from dcrl.errors import ConfigError
 
 
@@ -92,3 +92,43 @@ def test_cli_refuses_an_unknown_strategy_choice():
     result = CliRunner().invoke(app, ["train", "--serial", "--strategy", "omega"])
     assert result.exit_code == 2
     assert "omega" in result.output and "dcrl" in result.output
+
+
+def test_torch_threads_are_the_cores_the_actors_leave_unless_given(monkeypatch):
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(8)), raising=False)
+    assert RunConfig().torch_threads is None  # automatic by default
+    assert RunConfig().resolved().torch_threads == 8 - 2  # two actor processes share the machine
+    assert RunConfig().resolved(serial=True).torch_threads == 8  # one process: every core
+    assert RunConfig(actor=ActorConfig(n_actors=12)).resolved().torch_threads == 1
+    assert RunConfig(torch_threads=3).resolved(serial=True).torch_threads == 3
+    # config.json holds the number: a resolved config resolves to itself, also in the other mode.
+    assert build_config(None, {}, serial=True).torch_threads == 8
+    assert RunConfig.from_dict(RunConfig().resolved().to_dict()).resolved(serial=True).torch_threads == 6
+
+
+@pytest.mark.parametrize("threads", [0, -2, True])
+def test_bad_torch_threads_are_refused(threads):
+    with pytest.raises(ConfigError, match=r"torch_threads = .*; allowed: an integer > 0, or leave it out"):
+        RunConfig(torch_threads=threads).validate()
+
+
+def test_device_auto_resolves_to_what_torch_sees(monkeypatch):
+    import torch
+
+    for available, expected in ((False, "cpu"), (True, "cuda")):
+        monkeypatch.setattr(torch.cuda, "is_available", lambda available=available: available)
+        assert RunConfig().resolved().device == expected
+    assert RunConfig(device="cpu").resolved().device == "cpu"
+    with pytest.raises(ConfigError, match=r"device = 'gpu'; allowed: auto, cpu, cuda"):
+        RunConfig(device="gpu").validate()
+
+
+def test_a_cuda_device_this_machine_lacks_is_refused_before_starting(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    RunConfig(device="cuda").validate()  # an actor host without a GPU may read the learner's config
+    with pytest.raises(ConfigError, match=r"device = 'cuda'; this machine has no GPU .*allowed: auto, cpu"):
+        RunConfig(device="cuda").check_device()
+    result = CliRunner().invoke(app, ["train", "--serial", "--device", "cuda"])
+    assert result.exit_code == 2 and "device = 'cuda'" in result.output

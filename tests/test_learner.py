@@ -213,9 +213,39 @@ def test_learner_is_deterministic_for_a_seed(reward_fn):
     # update_many draws its batches together; it is just as reproducible.
     twins = [filled_learner(small_config(3), reward_fn) for _ in range(2)]
     first, second = (learner.update_many(10) for learner in twins)
-    assert first == second and len(first) == 10
+    assert first == second and first.updates == 10
     assert same_tensors(twins[0].ddpg.critic.state_dict(), twins[1].ddpg.critic.state_dict())
     assert twins[0].updates == 10 and twins[0].samples_drawn == 10 * 32
+
+
+def test_update_many_is_the_steps_of_its_batches_with_their_mean_metrics(reward_fn):
+    """update_many(n) trains on exactly the batches sample_batches(n) would draw, and averages their metrics."""
+    bulk, stepped = (filled_learner(small_config(), reward_fn) for _ in range(2))
+    metrics = bulk.update_many(5)
+    singles = [stepped.ddpg.update(batch) for batch in stepped.sample_batches(5)]
+    assert metrics.updates == 5 and bulk.updates == stepped.updates == 5
+    for name in ("critic_loss", "actor_loss", "mean_q"):
+        assert getattr(metrics, name) == pytest.approx(np.mean([getattr(m, name) for m in singles]), rel=1e-6)
+    for name in ("actor", "critic", "target_actor", "target_critic"):
+        assert same_tensors(getattr(bulk.ddpg, name).state_dict(), getattr(stepped.ddpg, name).state_dict())
+    # The generators are where they would be: the next draws agree too.
+    np.testing.assert_array_equal(bulk.sample_batch().observation, stepped.sample_batch().observation)
+    with pytest.raises(ValueError, match=">= 1"):
+        bulk.update_many(0)
+
+
+def test_large_batches_are_drawn_in_bounded_chunks_of_the_same_stream(reward_fn, monkeypatch):
+    """Above MAX_ROWS_PER_DRAW the draws get smaller; the batches are still sample_batches' draws of that size."""
+    from dcrl.services.learner import learner as learner_module
+
+    monkeypatch.setattr(learner_module, "MAX_ROWS_PER_DRAW", 2 * (32 + 16))  # two batches per draw
+    chunked, stepped = (filled_learner(small_config(), reward_fn) for _ in range(2))
+    chunked.update_many(5)
+    for draw in (2, 2, 1):
+        for batch in stepped.sample_batches(draw):
+            stepped.ddpg.update(batch)
+    assert same_tensors(chunked.ddpg.actor.state_dict(), stepped.ddpg.actor.state_dict())
+    assert chunked.samples_drawn == 5 * 32
 
 
 def test_learner_counts_and_batch_composition(reward_fn):
@@ -282,12 +312,12 @@ def test_save_and_load_resume_identical_updates(reward_fn, tmp_path):
     original.snapshot()
     original.save(tmp_path / "learner.pt")
     original.save(tmp_path / "no-replay.pt", include_replay=False)
-    expected = [original.update() for _ in range(2)] + original.update_many(3)
+    expected = [original.update() for _ in range(2)] + [original.update_many(3)]
 
     resumed = Learner(small_config(), reward_fn)
     resumed.load(tmp_path / "learner.pt")
     assert (resumed.updates, resumed.samples_drawn, resumed.snapshots_taken) == (4, 4 * 32, 1)
-    assert [resumed.update() for _ in range(2)] + resumed.update_many(3) == expected
+    assert [resumed.update() for _ in range(2)] + [resumed.update_many(3)] == expected
     for name in ("actor", "critic", "target_actor", "target_critic"):
         assert same_tensors(getattr(resumed.ddpg, name).state_dict(), getattr(original.ddpg, name).state_dict())
 
@@ -343,3 +373,59 @@ def test_updates_owed_holds_the_ratio_in_serial_mode():
     restored = SamplesPerInsertLimiter(samples_per_insert=102.4, min_size_to_sample=100, error_buffer=2688.0)
     restored.load_state_dict(limiter.state_dict())
     assert (restored.inserts, restored.samples) == (limiter.inserts, limiter.samples)
+
+
+# ---- CUDA (skipped where torch sees no GPU; every other test runs on the CPU)
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA GPU here (torch.cuda.is_available())")
+
+
+def parameter_vector(learner: Learner) -> torch.Tensor:
+    modules = (learner.ddpg.actor, learner.ddpg.critic)
+    return torch.cat([p.detach().cpu().reshape(-1) for m in modules for p in m.parameters()])
+
+
+@needs_cuda
+def test_a_cuda_learner_trains_as_the_cpu_learner(reward_fn):
+    cpu, cuda = (filled_learner(dataclasses.replace(small_config(), device=d), reward_fn) for d in ("cpu", "cuda"))
+    assert all(p.is_cuda for p in cuda.ddpg.critic.parameters())
+    initial = parameter_vector(cpu)
+    assert torch.equal(parameter_vector(cuda), initial)  # initialized on the CPU from the seed, then moved
+    first = [learner.update() for learner in (cpu, cuda)]
+    for name in ("critic_loss", "actor_loss", "mean_q"):  # same weights, batches and statistics: same losses
+        assert getattr(first[1], name) == pytest.approx(getattr(first[0], name), rel=1e-4, abs=1e-6)
+    later = [learner.update_many(6) for learner in (cpu, cuda)]
+    assert later[1].critic_loss == pytest.approx(later[0].critic_loss, rel=1e-3, abs=1e-5)
+    # Adam's first steps are nearly sign(gradient), so a gradient that rounding tips across zero moves one weight
+    # the other way: compare the whole movement, which such single weights hardly change.
+    moved = parameter_vector(cpu) - initial
+    gap = torch.linalg.vector_norm(parameter_vector(cuda) - parameter_vector(cpu))
+    assert gap < 2e-2 * torch.linalg.vector_norm(moved)
+    snapshot = cuda.snapshot()
+    assert all(isinstance(w, np.ndarray) for w in snapshot.actor_weights.values())
+    observation, goal = random_episode(np.random.default_rng(4)).observation, np.zeros((51, 3), np.float32)
+    np.testing.assert_allclose(cuda.ddpg.act(observation, goal), cpu.ddpg.act(observation, goal), atol=2e-2)
+
+
+@needs_cuda
+def test_a_checkpoint_moves_between_cuda_and_cpu(reward_fn, tmp_path):
+    cuda_config = dataclasses.replace(small_config(), device="cuda")
+    cuda = filled_learner(cuda_config, reward_fn)
+    cuda.update_many(3)
+    cuda.save(tmp_path / "cuda.pt")
+    state = torch.load(tmp_path / "cuda.pt", weights_only=True)  # no map_location: every tensor was saved on the host
+    tensors = [v for v in state["ddpg"]["actor_optimizer"]["state"][0].values()] + list(state["ddpg"]["actor"].values())
+    assert tensors and all(t.device.type == "cpu" for t in tensors)
+
+    cpu = Learner(small_config(), reward_fn)
+    cpu.load(tmp_path / "cuda.pt")
+    assert torch.equal(parameter_vector(cpu), parameter_vector(cuda)) and cpu.updates == 3
+    cpu.update_many(2)
+    cpu.save(tmp_path / "cpu.pt")
+    back = Learner(cuda_config, reward_fn)
+    back.load(tmp_path / "cpu.pt")
+    assert torch.equal(parameter_vector(back), parameter_vector(cpu))
+    optimizer_state = back.ddpg.critic_optimizer.state[next(back.ddpg.critic.parameters())]
+    assert optimizer_state["exp_avg"].is_cuda  # the optimizer went to the device with its parameters
+    expected = cpu.update_many(2)
+    assert back.update_many(2).critic_loss == pytest.approx(expected.critic_loss, rel=1e-3, abs=1e-5)

@@ -11,13 +11,16 @@
   0.95. `target_update_interval=1` is the per-update (Lillicrap et al.) variant, a one-argument switch.
 - Observation and goal normalizers are part of the model: they are updated from the new episodes (see
   `update_normalizers`), saved with it and published with the actor's weights.
+- Device: networks, optimizers, the normalizers' mean and std and the batches live on `device` (the CPU or a GPU).
+  A gradient step never waits for the device: `train_step` returns its losses as a device tensor that the caller
+  sums, and only the caller's one `tolist` per bulk of updates, a snapshot or a checkpoint copies to the host.
 """
 
 from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -42,10 +45,33 @@ _NORMALIZER_STREAM = 1
 
 @dataclass(frozen=True)
 class UpdateMetrics:
+    """Means over `updates` consecutive gradient steps (for a single step, its own values)."""
+
     critic_loss: float
     actor_loss: float
     mean_q: float
     """Mean online Q(s, a, g) over the batch."""
+    updates: int = 1
+
+
+class TensorBatch(NamedTuple):
+    """A `TransitionBatch` as float32 tensors on the learner's device, in the same field order."""
+
+    observation: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_observation: torch.Tensor
+    goal: torch.Tensor
+
+    def rows(self, start: int, stop: int) -> TensorBatch:
+        """Transitions start..stop-1 as views (no copy)."""
+        return TensorBatch(*(tensor[start:stop] for tensor in self))
+
+
+def mean_metrics(totals: torch.Tensor, updates: int) -> UpdateMetrics:
+    """The means of `updates` steps from the sum of their `train_step` results: one copy to the host for all."""
+    critic_loss, actor_loss, mean_q = totals.tolist()
+    return UpdateMetrics(critic_loss / updates, actor_loss / updates, mean_q / updates, updates)
 
 
 class DDPG:
@@ -56,6 +82,7 @@ class DDPG:
         seed: int,
         relabel_probability: float = 0.8,
         target_update_interval: int = TARGET_UPDATE_INTERVAL,
+        device: torch.device | str = "cpu",
     ) -> None:
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval = {target_update_interval}; it must be an integer >= 1")
@@ -68,13 +95,17 @@ class DDPG:
         self.target_update_interval = target_update_interval
         self.clip_return = 1.0 / (1.0 - config.gamma)
         self.updates = 0
+        self.device = torch.device(device)
 
         dims = (task.observation_dim, task.goal_dim, task.action_dim, config.hidden_size, config.hidden_layers)
         generator = torch.Generator().manual_seed(seed)
         self.actor = Actor(*dims, max_action=MAX_ACTION)
         self.critic = Critic(*dims, max_action=MAX_ACTION)
+        # Initialized on the CPU, then moved: the same seed gives the same initial weights on every device.
         init_weights(self.actor, generator)
         init_weights(self.critic, generator)
+        self.actor.to(self.device)
+        self.critic.to(self.device)
         self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         # fused: one kernel for all parameters; on CPU ~2.4x faster than the default per-tensor loop, same math.
@@ -88,11 +119,11 @@ class DDPG:
         ]
 
         self.observation_normalizer = RunningNormalizer(
-            task.observation_dim, config.normalizer_eps, config.clip_observation, config.normalizer_clip
+            task.observation_dim, config.normalizer_eps, config.clip_observation, config.normalizer_clip, self.device
         )
         # baselines clips goals with clip_obs too before normalizing them.
         self.goal_normalizer = RunningNormalizer(
-            task.goal_dim, config.normalizer_eps, config.clip_observation, config.normalizer_clip
+            task.goal_dim, config.normalizer_eps, config.clip_observation, config.normalizer_clip, self.device
         )
         self._rng = np.random.default_rng([seed, _NORMALIZER_STREAM])
 
@@ -115,12 +146,31 @@ class DDPG:
 
     def update(self, batch: TransitionBatch) -> UpdateMetrics:
         """One gradient step of critic and actor on `batch`, then the target update when it is due."""
+        return mean_metrics(self.train_step(self.to_device(batch)), 1)
+
+    def to_device(self, batch: TransitionBatch) -> TensorBatch:
+        """The batch as tensors on this DDPG's device: shared memory on the CPU, an asynchronous copy to a GPU."""
         _check_float32(batch)
-        observation = self.observation_normalizer.normalize_tensor(torch.from_numpy(batch.observation))
-        next_observation = self.observation_normalizer.normalize_tensor(torch.from_numpy(batch.next_observation))
-        goal = self.goal_normalizer.normalize_tensor(torch.from_numpy(batch.goal))
-        action = torch.from_numpy(batch.action)
-        reward = torch.from_numpy(batch.reward)
+        arrays = (batch.observation, batch.action, batch.reward, batch.next_observation, batch.goal)
+        if self.device.type == "cpu":
+            return TensorBatch(*(torch.from_numpy(array) for array in arrays))
+        # From pinned host memory a non_blocking copy is a DMA transfer queued behind the running gradient steps,
+        # so the host goes on sampling instead of waiting for the device.
+        return TensorBatch(
+            *(torch.from_numpy(array).pin_memory().to(self.device, non_blocking=True) for array in arrays)
+        )
+
+    def train_step(self, batch: TensorBatch) -> torch.Tensor:
+        """`update` on a batch already on the device; (critic_loss, actor_loss, mean_q) as a device tensor.
+
+        Nothing here waits for the device (no `.item()`): the caller sums the results of many steps and copies
+        the sum to the host once (`mean_metrics`).
+        """
+        observation = self.observation_normalizer.normalize_tensor(batch.observation)
+        next_observation = self.observation_normalizer.normalize_tensor(batch.next_observation)
+        goal = self.goal_normalizer.normalize_tensor(batch.goal)
+        action = batch.action
+        reward = batch.reward
 
         with torch.no_grad():
             next_q = self.target_critic(next_observation, goal, self.target_actor(next_observation, goal))
@@ -145,7 +195,7 @@ class DDPG:
         self.updates += 1
         if self.updates % self.target_update_interval == 0:
             self.update_target_networks()
-        return UpdateMetrics(critic_loss=critic_loss.item(), actor_loss=actor_loss.item(), mean_q=q.mean().item())
+        return torch.stack((critic_loss.detach(), actor_loss.detach(), q.detach().mean()))
 
     @torch.no_grad()
     def update_target_networks(self) -> None:
@@ -155,9 +205,9 @@ class DDPG:
     @torch.no_grad()
     def act(self, observation: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Deterministic actions for raw observations (B, obs_dim) and goals (B, goal_dim), float32."""
-        normalized_observation = torch.from_numpy(self.observation_normalizer.normalize(observation))
-        normalized_goal = torch.from_numpy(self.goal_normalizer.normalize(goal))
-        return self.actor(normalized_observation, normalized_goal).numpy()
+        normalized_observation = torch.from_numpy(self.observation_normalizer.normalize(observation)).to(self.device)
+        normalized_goal = torch.from_numpy(self.goal_normalizer.normalize(goal)).to(self.device)
+        return self.actor(normalized_observation, normalized_goal).cpu().numpy()
 
     def snapshot(self, version: int) -> PolicySnapshot:
         return PolicySnapshot(
@@ -168,7 +218,8 @@ class DDPG:
         )
 
     def state_dict(self) -> dict[str, Any]:
-        return {
+        """Everything to resume, every tensor on the host: a checkpoint loads on any device, GPU or none."""
+        state = {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
             "target_actor": self.target_actor.state_dict(),
@@ -180,8 +231,10 @@ class DDPG:
             "updates": self.updates,
             "rng": self._rng.bit_generator.state,
         }
+        return state if self.device.type == "cpu" else _on_host(state)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load `state_dict` from any device: modules copy into their own device, optimizers move their state."""
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.target_actor.load_state_dict(state["target_actor"])
@@ -192,6 +245,17 @@ class DDPG:
         self.goal_normalizer.load_state_dict(state["goal_normalizer"])
         self.updates = int(state["updates"])
         self._rng.bit_generator.state = state["rng"]
+
+
+def _on_host(value: Any) -> Any:
+    """`value` with every tensor in its dicts and lists copied to the CPU (on the CPU already: the same tensor)."""
+    if isinstance(value, torch.Tensor):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {key: _on_host(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_on_host(item) for item in value)
+    return value
 
 
 def _check_float32(batch: TransitionBatch) -> None:

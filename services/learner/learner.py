@@ -18,24 +18,32 @@ from dcrl.config import RunConfig, Strategy
 from dcrl.data import Episode, PolicySnapshot
 from dcrl.envs import RewardFunction
 
-from .ddpg import DDPG, UpdateMetrics
+from .ddpg import DDPG, UpdateMetrics, mean_metrics
 from .replay import EpisodeReplayBuffer
-from .sampling import TransitionBatch, sample_training_batches
+from .sampling import TransitionBatch, sample_training_chunk
 
 CHECKPOINT_FORMAT = 1
 
 MAX_BATCHES_PER_DRAW = 64
-"""update_many draws at most this many batches at once (~6 MB at 384 transitions of FetchPush each)."""
+"""update_many draws at most this many batches at once (~6 MB at 384 transitions of FetchPush each)..."""
+MAX_ROWS_PER_DRAW = MAX_BATCHES_PER_DRAW * 384
+"""...and at most this many transitions, so that draws of the paper's 6,144-transition batches (4 at a time) stay
+as small; at that size numpy's per-call cost no longer matters."""
 
 
 class Learner:
     def __init__(self, config: RunConfig, reward_fn: RewardFunction) -> None:
         self.config = config.resolved()
+        self.config.check_device()
         self.task = self.config.task
         self.reward_fn = reward_fn
         self.buffer = EpisodeReplayBuffer(self.task, self.config.replay.capacity)
         self.ddpg = DDPG(
-            self.task, self.config.ddpg, self.config.seed, relabel_probability=self.config.replay.relabel_probability
+            self.task,
+            self.config.ddpg,
+            self.config.seed,
+            relabel_probability=self.config.replay.relabel_probability,
+            device=self.config.device,
         )
         self.rng = seeding.learner_rng(self.config.seed)
         self.augmentation_goals = np.zeros((0, self.task.goal_dim), dtype=np.float32)
@@ -64,18 +72,29 @@ class Learner:
             raise ValueError("augmentation goals hold NaN or inf")
         self.augmentation_goals = np.array(goals, dtype=np.float32)
 
+    @property
+    def augmented_per_batch(self) -> int:
+        """Augmented transitions on top of each batch: none for plain HER, w/o TA, or before the curriculum's goals."""
+        augmenting = self.transition_augmentation and self.augmentation_goals.shape[0] > 0
+        return self.config.curriculum.augmented_transitions if augmenting else 0
+
     def sample_batches(self, n: int) -> list[TransitionBatch]:
         """The next n training batches: batch_size HER transitions each, plus the augmented ones when they apply."""
+        per_batch = self.config.ddpg.batch_size + self.augmented_per_batch
+        chunk = self._sample_chunk(n)
+        return [chunk.rows(i * per_batch, (i + 1) * per_batch) for i in range(n)]
+
+    def _sample_chunk(self, n: int) -> TransitionBatch:
+        """The next n training batches as one chunk of rows (see `sample_training_chunk`)."""
         if len(self.buffer) == 0:
             raise RuntimeError("the learner has no transitions yet: add episodes before sampling or updating")
-        augmenting = self.transition_augmentation and self.augmentation_goals.shape[0] > 0
-        return sample_training_batches(
+        return sample_training_chunk(
             self.buffer,
             n,
             self.config.ddpg.batch_size,
             self.config.replay.relabel_probability,
             self.augmentation_goals,
-            self.config.curriculum.augmented_transitions if augmenting else 0,
+            self.augmented_per_batch,
             self.reward_fn,
             self.rng,
         )
@@ -89,23 +108,31 @@ class Learner:
         `samples_drawn` grows by batch_size: the samples-per-insert ratio counts HER replay samples, and the augmented
         transitions come on top of them (as in the paper, where the augmented batch is extra).
         """
-        return self.update_many(1)[0]
+        return self.update_many(1)
 
-    def update_many(self, n: int) -> list[UpdateMetrics]:
-        """n gradient steps, their batches drawn together up front.
+    def update_many(self, n: int) -> UpdateMetrics:
+        """n gradient steps, their batches drawn together in bounded chunks; the means of their losses.
 
         The same as n calls of `update` in distribution (batches depend on the buffer and the generator, never on
-        the weights, and nothing is added in between), but faster: drawing n batches at once pays numpy's per-call
-        cost once instead of n times. The serial trainer and the learner service call this with the updates owed.
+        the weights, and nothing is added in between), but faster: drawing many batches at once pays numpy's
+        per-call cost once instead of n times, a chunk goes to the device in one copy, and no step waits for the
+        device: the losses are summed there and reach the host once, at the end. The batch stream depends only on
+        the replay contents, the generator and n, so a run is reproducible and resumable exactly. The serial
+        trainer and the learner service call this with the updates owed.
         """
         if n < 1:
             raise ValueError(f"update_many({n}): the number of updates must be >= 1")
-        metrics: list[UpdateMetrics] = []
-        for first in range(0, n, MAX_BATCHES_PER_DRAW):  # bounded draws keep memory flat for any n
-            for batch in self.sample_batches(min(MAX_BATCHES_PER_DRAW, n - first)):
-                metrics.append(self.ddpg.update(batch))
-                self.samples_drawn += self.config.ddpg.batch_size
-        return metrics
+        batch_size = self.config.ddpg.batch_size
+        per_batch = batch_size + self.augmented_per_batch
+        per_draw = max(1, min(MAX_BATCHES_PER_DRAW, MAX_ROWS_PER_DRAW // per_batch))
+        totals = torch.zeros(3, device=self.ddpg.device)
+        for first in range(0, n, per_draw):  # bounded draws keep memory flat for any n
+            count = min(per_draw, n - first)
+            chunk = self.ddpg.to_device(self._sample_chunk(count))
+            for i in range(count):
+                totals += self.ddpg.train_step(chunk.rows(i * per_batch, (i + 1) * per_batch))
+                self.samples_drawn += batch_size
+        return mean_metrics(totals, n)
 
     def snapshot(self) -> PolicySnapshot:
         """The current policy; its version is the number of snapshots taken so far, this one included (1, 2, ...)."""

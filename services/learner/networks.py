@@ -71,8 +71,13 @@ class Critic(nn.Module):
 
 
 def actor_weights_to_numpy(actor: Actor) -> dict[str, np.ndarray]:
-    """The actor's state_dict as float32 numpy copies, for a `PolicySnapshot` (safe to send or keep)."""
-    return {name: tensor.detach().to(torch.float32).numpy().copy() for name, tensor in actor.state_dict().items()}
+    """The actor's state_dict as float32 numpy copies on the host, for a `PolicySnapshot` (safe to send or keep).
+
+    This is the only place a learner on a GPU copies weights to the host: once per broadcast, not per update.
+    """
+    return {
+        name: tensor.detach().to("cpu", torch.float32).numpy().copy() for name, tensor in actor.state_dict().items()
+    }
 
 
 def load_actor_weights(actor: Actor, weights: dict[str, np.ndarray]) -> None:

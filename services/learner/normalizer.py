@@ -7,6 +7,8 @@ numpy path and the actors' `Policy` (via `NormalizerStats`) all compute
     clip((clip(x, +-clip_raw) - mean) / std, +-clip)
 
 with the same float32 operands, so one weight file plus one set of statistics is exactly one policy everywhere.
+The statistics live on the host; a learner on a GPU keeps a device copy of mean and std for its batches, refreshed
+whenever they change (once per episode, never per update).
 """
 
 from __future__ import annotations
@@ -18,7 +20,14 @@ from dcrl.data import NormalizerStats
 
 
 class RunningNormalizer:
-    def __init__(self, dim: int, eps: float = 0.01, clip_raw: float = 200.0, clip: float = 5.0) -> None:
+    def __init__(
+        self,
+        dim: int,
+        eps: float = 0.01,
+        clip_raw: float = 200.0,
+        clip: float = 5.0,
+        device: torch.device | str = "cpu",
+    ) -> None:
         if dim <= 0:
             raise ValueError(f"normalizer dim = {dim}; it must be the positive size of the vectors it normalizes")
         if not (eps > 0 and clip_raw > 0 and clip > 0):
@@ -33,8 +42,11 @@ class RunningNormalizer:
         # Before any data: mean 0, std 1 (baselines starts the same way), so an untrained policy sees clipped x.
         self._mean = np.zeros(dim, dtype=np.float32)
         self._std = np.ones(dim, dtype=np.float32)
-        self._mean_tensor = torch.from_numpy(self._mean)
-        self._std_tensor = torch.from_numpy(self._std)
+        self.device = torch.device(device)
+        # On the CPU the tensors share the arrays' memory and see every change without a copy; on another device
+        # they are copies that `_publish` refreshes.
+        self._mean_tensor = torch.from_numpy(self._mean).to(self.device)
+        self._std_tensor = torch.from_numpy(self._std).to(self.device)
 
     @property
     def count(self) -> int:
@@ -66,9 +78,16 @@ class RunningNormalizer:
         # E[x^2] - E[x]^2 can come out slightly negative from rounding; the eps floor covers that too.
         variance = self._sum_of_squares / self._count - np.square(mean)
         std = np.sqrt(np.maximum(np.square(self.eps), variance))
-        # Write in place: the torch tensors share this memory, so they see the new statistics without a copy.
+        # Write in place: on the CPU the torch tensors share this memory, so they see the new statistics.
         self._mean[:] = mean
         self._std[:] = std
+        self._publish()
+
+    def _publish(self) -> None:
+        """Copy the host statistics to the device tensors (nothing to do on the CPU, where they share memory)."""
+        if self.device.type != "cpu":
+            self._mean_tensor.copy_(torch.from_numpy(self._mean))
+            self._std_tensor.copy_(torch.from_numpy(self._std))
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """Normalize any array whose last axis is `dim`, in float32 (the precision the networks see)."""
@@ -76,7 +95,7 @@ class RunningNormalizer:
         return _normalize_numpy(x, self._mean, self._std, self.clip_raw, self.clip)
 
     def normalize_tensor(self, x: torch.Tensor) -> torch.Tensor:
-        """The same as `normalize`, for a float32 torch batch (..., dim); the result is a new tensor."""
+        """The same as `normalize`, for a float32 torch batch (..., dim) on this normalizer's device; a new tensor."""
         clipped = torch.clamp(x, -self.clip_raw, self.clip_raw)
         return torch.clamp_((clipped - self._mean_tensor) / self._std_tensor, -self.clip, self.clip)
 
@@ -113,6 +132,7 @@ class RunningNormalizer:
         if self._count == 0:
             self._mean[:] = 0.0
             self._std[:] = 1.0
+            self._publish()
         self._recompute()
 
 

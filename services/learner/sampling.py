@@ -154,7 +154,28 @@ def sample_training_batches(
     concatenate(sample_her_batch(...), sample_augmented_batch(...)), but all of them come from one index draw, one
     gather per array and one reward call. That matters: after a gradient step has flushed the CPU caches, every
     distinct numpy call costs tens of microseconds, so per-call overhead, not data, dominates batches this small.
-    The batches are views into one chunk of memory.
+    The batches are views into one chunk of memory, the one `sample_training_chunk` returns.
+    """
+    per_batch = batch_size + augmented
+    chunk = sample_training_chunk(
+        buffer, batches, batch_size, relabel_probability, augmentation_goals, augmented, reward_fn, rng
+    )
+    return [chunk.rows(i * per_batch, (i + 1) * per_batch) for i in range(batches)]
+
+
+def sample_training_chunk(
+    buffer: EpisodeReplayBuffer,
+    batches: int,
+    batch_size: int,
+    relabel_probability: float,
+    augmentation_goals: np.ndarray,
+    augmented: int,
+    reward_fn: RewardFunction,
+    rng: np.random.Generator,
+) -> TransitionBatch:
+    """The batches of `sample_training_batches` as one batch of batches * (batch_size + augmented) rows, in order.
+
+    A learner on a GPU copies the whole chunk to the device at once and slices its batches there.
     """
     if augmented > 0:
         _check_goals(augmentation_goals, buffer)
@@ -169,8 +190,7 @@ def sample_training_batches(
         goal[:, batch_size:] = augmentation_goals.take(
             rng.integers(0, augmentation_goals.shape[0], size=(batches, augmented)), axis=0
         )
-    chunk = gather_transitions(buffer, episode, step, goal.reshape(batches * per_batch, -1), reward_fn)
-    return [chunk.rows(i * per_batch, (i + 1) * per_batch) for i in range(batches)]
+    return gather_transitions(buffer, episode, step, goal.reshape(batches * per_batch, -1), reward_fn)
 
 
 def _check_goals(goals: np.ndarray, buffer: EpisodeReplayBuffer) -> None:

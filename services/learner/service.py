@@ -151,13 +151,16 @@ class LearnerService:
         waits, so a learning curve in env steps does not depend on which side is faster.
         """
         batch = self.config.ddpg.batch_size
+        every = self.config.schedule.broadcast_every_updates
         done = 0
-        while done < max_updates and self.limiter.updates_owed(batch) > 0:
-            metrics = self.learner.update()
-            self.tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q)
-            self.limiter.sample(batch)
-            done += 1
-            if self.learner.updates % self.config.schedule.broadcast_every_updates == 0:
+        while done < max_updates and (owed := self.limiter.updates_owed(batch)) > 0:
+            # Updates in bulk (one host synchronization each), a bulk ending at the next broadcast at the latest.
+            bulk = min(owed, max_updates - done, every - self.learner.updates % every)
+            metrics = self.learner.update_many(bulk)
+            self.tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q, metrics.updates)
+            self.limiter.sample(bulk * batch)
+            done += bulk
+            if self.learner.updates % every == 0:
                 self.broadcast(self.learner.snapshot())
         return done
 
@@ -246,6 +249,8 @@ class LearnerService:
 
 
 def run_learner(config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None) -> None:
+    config = config.resolved()  # automatic torch threads and device become concrete here
+    assert config.torch_threads is not None
     torch.set_num_threads(config.torch_threads)
     service = LearnerService(config, runtime, run)
     try:
