@@ -6,6 +6,7 @@ Settings come from, in rising precedence: the defaults of `RunConfig`, a `--conf
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -17,6 +18,7 @@ import typer
 
 from dcrl.config import Ranking, RunConfig, Strategy
 from dcrl.errors import ConfigError
+from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names
 from dcrl.runs import EpochMetrics
 
 app = typer.Typer(
@@ -46,27 +48,24 @@ def load_config_file(path: Path) -> dict[str, Any]:
     return data
 
 
-def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    merged = dict(base)
-    for key, value in overrides.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
-        else:
-            merged[key] = value
-    return merged
+def build_config(
+    config_file: Path | None, overrides: dict[str, Any], preset: str | None = None, serial: bool = False
+) -> RunConfig:
+    """The defaults, then the preset, then the file, then the flags (only those given); validated.
 
-
-def build_config(config_file: Path | None, overrides: dict[str, Any], serial: bool = False) -> RunConfig:
-    """Defaults, then the file, then the flags (only those given); validated."""
-    data = RunConfig().to_dict()
-    if config_file is not None:
-        data = _merge(data, load_config_file(config_file))
+    The preset is the `--preset` flag, else the file's `preset`, else `DEFAULT_PRESET`.
+    """
+    file_settings = load_config_file(config_file) if config_file is not None else {}
     flags = {section: values for section, values in overrides.items() if values is not None}
     for section, values in list(flags.items()):
         if isinstance(values, dict):
             flags[section] = {key: value for key, value in values.items() if value is not None}
-    config = RunConfig.from_dict(_merge(data, flags))
-    return config.resolved(serial=serial)
+    settings = merge_settings(file_settings, flags)
+    name = preset or settings.pop("preset", None) or DEFAULT_PRESET
+    settings.pop("preset", None)
+    if not isinstance(name, str):
+        raise ConfigError(f"preset = {name!r}; allowed: {', '.join(preset_names())}")
+    return RunConfig.from_preset(name, settings).resolved(serial=serial)
 
 
 def fail(message: str) -> typer.Exit:
@@ -103,8 +102,43 @@ def train(
     run_dir: Annotated[Path | None, typer.Option(help="Run folder; default under runs/.")] = None,
     serial: Annotated[bool, typer.Option("--serial", help="All components in one process, no Zenoh.")] = False,
     device: Annotated[str | None, typer.Option(help="Learner's device: auto, cpu or cuda [default: auto].")] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            help=f"Training schedule, a file in dcrl/presets/: paper or single-worker [default: {DEFAULT_PRESET}]."
+        ),
+    ] = None,
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            help="Continue the stopped run in this folder with its own config.json (only --steps may change)."
+        ),
+    ] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run already in --run-dir.")] = False,
 ) -> None:
     """Train on this machine: curriculum, learner and actors, with live progress and a run folder."""
+    if resume is not None:
+        given = {
+            name: value
+            for name, value in locals().items()
+            if name not in ("resume", "steps", "serial") and value not in (None, False)
+        }
+        if given:
+            raise fail(f"--resume continues a run with its own config.json; it takes only --steps, not {sorted(given)}")
+        try:
+            config = resumed_config(resume, steps)
+        except ConfigError as error:
+            raise fail(str(error)) from None
+        if serial:
+            run_serial(config, resume=True)
+            return
+        from dcrl.launch import run_local
+
+        try:
+            code = run_local(config, resume=True)
+        except ConfigError as error:
+            raise fail(str(error)) from None
+        raise typer.Exit(code=code)
     try:
         config = build_config(
             config_file,
@@ -130,35 +164,92 @@ def train(
                     "samples_per_insert": samples_per_insert,
                 },
             },
+            preset=preset,
             serial=serial,
         )
         config.check_device()  # all of this run's services start on this machine, the learner among them
     except ConfigError as error:
         raise fail(str(error)) from None
+    if config.run_dir is None:
+        from dcrl.runs import default_run_dir
+
+        config = dataclasses.replace(config, run_dir=default_run_dir(config))
     if serial:
-        run_serial(config)
+        run_serial(config, overwrite=overwrite)
     else:
         from dcrl.launch import run_local
 
-        raise typer.Exit(code=run_local(config))
+        try:
+            code = run_local(config, overwrite=overwrite)
+        except ConfigError as error:
+            raise fail(str(error)) from None
+        raise typer.Exit(code=code)
 
 
-def run_serial(config: RunConfig) -> None:
-    from dcrl.runs import RunFolder, default_run_dir
+def resumed_config(run_dir: Path, steps: int | None) -> RunConfig:
+    """The config of the run in `run_dir`, with a new step budget if one is given."""
+    from dcrl.runs import load_run_config
+
+    config = dataclasses.replace(load_run_config(run_dir), run_dir=run_dir)
+    if steps is not None:
+        config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, total_env_steps=steps))
+    return config.resolved()
+
+
+def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False) -> None:
+    """A serial run in config.run_dir; SIGINT or SIGTERM stop it after the current round with a checkpoint."""
+    import signal
+
+    from dcrl.checkpoint import load_checkpoint
+    from dcrl.runs import SERIAL_CHECKPOINT, RunFolder
     from dcrl.serial import SerialTrainer
 
-    path = config.run_dir or default_run_dir(config)
-    run = RunFolder(path, config)
-    typer.echo(f"serial run of {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}: {path}")
-    trainer = SerialTrainer(config, run)
+    assert config.run_dir is not None
+    path = config.run_dir
+    trainer = SerialTrainer(config)
     try:
-        history = trainer.run(on_epoch=lambda metrics: typer.echo(format_progress(metrics)))
+        if resume:
+            checkpoint = path / "checkpoints" / SERIAL_CHECKPOINT
+            if not checkpoint.is_file():
+                raise fail(f"{path} has no serial checkpoint ({checkpoint}); was it started without --serial?")
+            try:
+                trainer.load_state_dict(load_checkpoint(checkpoint))
+            except (KeyError, ValueError, TypeError) as error:
+                raise fail(f"cannot resume from {checkpoint}: {error}") from None
+            run = RunFolder.resume(path, trainer.config, trainer.env_steps)
+            verb = f"resuming at {trainer.env_steps:,d} env steps"
+        else:
+            run = RunFolder(path, trainer.config, overwrite=overwrite)
+            verb = "serial run"
+    except ConfigError as error:
+        trainer.close()
+        raise fail(str(error)) from None
+    except BaseException:
+        trainer.close()
+        raise
+    trainer.run_folder = run
+    typer.echo(f"{verb} of {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}: {path}")
+    stopping: list[str] = []
+
+    def request_stop(signum: int, frame: object) -> None:
+        if stopping:  # a second signal: stop now, keeping the last checkpoint on disk
+            raise KeyboardInterrupt
+        stopping.append(signal.Signals(signum).name)
+        typer.echo(f"{stopping[0]}: stopping after this round with a checkpoint (again to stop at once)", err=True)
+
+    previous = {signum: signal.signal(signum, request_stop) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        trainer.run(on_epoch=lambda metrics: typer.echo(format_progress(metrics)), stop_early=lambda: bool(stopping))
     except KeyboardInterrupt:
-        typer.echo("interrupted: the run folder holds every finished epoch", err=True)
-        history = trainer.history
+        typer.echo("interrupted: the run folder holds every finished epoch and the last checkpoint", err=True)
     finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         trainer.close()
         run.close()
+    history = trainer.history
+    if stopping:
+        typer.echo(f"stopped at {trainer.env_steps:,d} env steps; continue with: dcrl train --serial --resume {path}")
     if history:
         typer.echo(f"final test success {history[-1].test_success:.2f} after {history[-1].env_steps:,d} env steps")
 
@@ -203,6 +294,9 @@ PortOption = Annotated[
     int, typer.Option("--port", help="Loopback rendezvous port when no endpoint is given (one machine).")
 ]
 LogLevel = Annotated[str, typer.Option("--log-level", help="debug, info, warning or error.")]
+ResumeServiceOption = Annotated[
+    bool, typer.Option("--resume", help="Continue from the checkpoint in --run-dir (its versions and counters go on).")
+]
 
 
 def session_config(
@@ -257,6 +351,8 @@ def learner(
     zenoh_config: ZenohConfigOption = None,
     port: PortOption = 7447,
     log_level: LogLevel = "info",
+    resume: ResumeServiceOption = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run already in --run-dir.")] = False,
 ) -> None:
     """The DDPG + HER learner: takes episodes, trains at the samples-per-insert ratio, broadcasts weights,
     evaluates every epoch and writes the run folder."""
@@ -267,11 +363,24 @@ def learner(
     config, keys, session = service_setup(
         config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
     )
-    folder = RunFolder(run_dir or config.run_dir or default_run_dir(config), config)
+    path = run_dir or config.run_dir or default_run_dir(config)
+    try:
+        if resume:
+            from dcrl.checkpoint import load_checkpoint
+            from dcrl.runs import LEARNER_CHECKPOINT
+
+            checkpoint = path / "checkpoints" / LEARNER_CHECKPOINT
+            if not checkpoint.is_file():
+                raise ConfigError(f"--resume: {path} has no learner checkpoint ({checkpoint})")
+            folder = RunFolder.resume(path, config, int(load_checkpoint(checkpoint)["env_steps"]))
+        else:
+            folder = RunFolder(path, config, overwrite=overwrite)
+    except ConfigError as error:
+        raise fail(str(error)) from None
     try:
         with ServiceRuntime("learner", f"learner-{os.getpid()}", keys, session) as runtime:
             install_signal_handlers(runtime.request_stop)
-            run_learner(config, runtime, folder)
+            run_learner(config, runtime, folder, resume=resume)
     finally:
         folder.close()
 
@@ -288,6 +397,8 @@ def curriculum(
     zenoh_config: ZenohConfigOption = None,
     port: PortOption = 7447,
     log_level: LogLevel = "info",
+    run_dir: Annotated[Path | None, typer.Option(help="Run folder for the curriculum's checkpoint.")] = None,
+    resume: ResumeServiceOption = False,
 ) -> None:
     """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change."""
     from dcrl.services.curriculum.service import run_curriculum
@@ -296,9 +407,11 @@ def curriculum(
     config, keys, session = service_setup(
         config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
     )
+    if resume and run_dir is None:
+        raise fail("--resume needs --run-dir: the run folder that holds the curriculum's checkpoint")
     with ServiceRuntime("curriculum", "0", keys, session) as runtime:
         install_signal_handlers(runtime.request_stop)
-        run_curriculum(config, runtime)
+        run_curriculum(config, runtime, run_dir, resume=resume)
 
 
 @app.command()

@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 
 from dcrl.envs import TaskSpec, task_spec
 from dcrl.errors import ConfigError
+from dcrl.presets import merge_settings, preset_names, preset_settings
 
 
 class Strategy(enum.StrEnum):
@@ -147,6 +148,9 @@ class RunConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     run_dir: Path | None = None
     """Where the run folder goes; None means runs/<env>-<strategy>-s<seed>-<time>."""
+    preset: str = "single-worker"
+    """The shipped schedule (dcrl/presets/<name>.toml) these settings started from; the defaults above are
+    `single-worker`. `RunConfig.from_preset` and `dcrl train --preset` layer a preset's settings and record its name."""
     torch_threads: int | None = None
     """The learner's intra-op torch threads; None (the default) picks them from the cores this process may use:
     all of them in a serial run, else those the actor processes leave (cores - n_actors, at least 1).
@@ -154,6 +158,19 @@ class RunConfig:
     device: str = "auto"
     """Where the learner trains: cpu, cuda (cuda:N), or auto (cuda when torch sees a GPU, else cpu), resolved into
     config.json as the concrete device. Actors always act on the CPU."""
+
+    @classmethod
+    def from_preset(cls, name: str, settings: dict[str, Any] | None = None) -> RunConfig:
+        """The defaults, then preset `name` for the task, then `settings` (a partial config.json layout) on top.
+
+        The task is `settings["env_id"]` when given, so a preset's per-task table applies to the task it will run.
+        """
+        settings = settings or {}
+        env_id = settings.get("env_id", cls.env_id)
+        data = merge_settings(cls().to_dict(), preset_settings(name, env_id))
+        data = merge_settings(data, settings)
+        data["preset"] = name
+        return cls.from_dict(data)
 
     @property
     def task(self) -> TaskSpec:
@@ -253,6 +270,8 @@ class RunConfig:
             )
         if re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is None:
             raise ConfigError(f"device = {self.device!r}; allowed: auto, cpu, cuda (or cuda:N for GPU N)")
+        if self.preset not in preset_names():
+            raise ConfigError(f"preset = {self.preset!r}; allowed: {', '.join(preset_names())}")
         if self.seed < 0:
             raise ConfigError(f"seed = {self.seed}; allowed: an integer >= 0")
 

@@ -4,4 +4,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install.sh
-exec .venv/bin/dcrl train --env FetchReach-v4 --steps 6000 --eval-every 1000 --n-actors 2 "$@"
+exec .venv/bin/dcrl train --preset single-worker --env FetchReach-v4 --steps 6000 --eval-every 1000 --n-actors 2 "$@"

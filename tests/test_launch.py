@@ -45,6 +45,8 @@ def test_ctrl_c_stops_every_process_and_keeps_the_run_folder(tmp_path):
             "-m",
             "dcrl",
             "train",
+            "--preset",
+            "single-worker",
             "--env",
             "FetchReach-v4",
             "--steps",
