@@ -4,7 +4,11 @@ Layout of `<run_dir>/`:
     config.json        the resolved RunConfig (every default filled in), enough to repeat the run
     metrics.csv        one row per evaluation epoch, columns in `METRIC_COLUMNS`
     events.out.tfevents.*  the same scalars for TensorBoard (`tensorboard --logdir runs/`)
-    checkpoints/       learner checkpoints, `step_<env_steps>.pt`, and `latest.pt`
+    checkpoints/       resume checkpoints (below) and learner checkpoints without replay, `step_<env_steps>.pt`
+    logs/              each service's log (embedded runs)
+
+Resume checkpoints hold the whole state of a run (replay included) and are rewritten after every epoch and at
+stop: `resume.pt` of a serial run, `learner-resume.pt` and `curriculum-resume.pt` of a distributed one.
 """
 
 from __future__ import annotations
@@ -14,8 +18,14 @@ import json
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 from dcrl.config import RunConfig
+from dcrl.errors import ConfigError
+
+SERIAL_CHECKPOINT = "resume.pt"
+LEARNER_CHECKPOINT = "learner-resume.pt"
+CURRICULUM_CHECKPOINT = "curriculum-resume.pt"
 
 
 @dataclass(frozen=True)
@@ -36,6 +46,17 @@ class EpochMetrics:
     mean_q: float
     episodes_per_second: float
     updates_per_second: float
+
+    def as_row(self) -> dict[str, float]:
+        return {name: getattr(self, name) for name in METRIC_COLUMNS}
+
+    @classmethod
+    def from_row(cls, row: dict[str, float]) -> EpochMetrics:
+        integers = {"env_steps", "episodes", "updates"}
+        values: dict[str, Any] = {
+            name: int(row[name]) if name in integers else float(row[name]) for name in METRIC_COLUMNS
+        }
+        return cls(**values)
 
 
 METRIC_COLUMNS = [f.name for f in fields(EpochMetrics)]
@@ -67,6 +88,20 @@ class EpochTally:
         self.critic_loss += critic_loss * updates
         self.actor_loss += actor_loss * updates
         self.mean_q += mean_q * updates
+
+    def state_dict(self) -> dict[str, float]:
+        """The sums so far and the epoch's elapsed seconds (a resumed epoch's rates count only time spent on it)."""
+        sums = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "started"}
+        return {**sums, "elapsed": time.perf_counter() - self.started}
+
+    @classmethod
+    def from_state(cls, state: dict[str, float]) -> EpochTally:
+        values = {f.name: state[f.name] for f in fields(cls) if f.name != "started"}
+        integers = {"episodes", "successes", "explorations", "policy_lag", "updates"}
+        typed: dict[str, Any] = {name: int(v) if name in integers else float(v) for name, v in values.items()}
+        tally = cls(**typed)
+        tally.started = time.perf_counter() - float(state["elapsed"])
+        return tally
 
     @property
     def mean_policy_lag(self) -> float:
@@ -105,25 +140,48 @@ def default_run_dir(config: RunConfig) -> Path:
 
 
 class RunFolder:
-    """Writes a run's artefacts; created once by whoever wires the run (serial trainer or `dcrl train`)."""
+    """Writes a run's artefacts; opened once by whoever wires the run (serial trainer or `dcrl train`).
 
-    def __init__(self, path: Path, config: RunConfig, tensorboard: bool = True) -> None:
+    `RunFolder(path, config)` starts a new run and refuses a folder that already holds one (unless `overwrite`);
+    `RunFolder.resume(path, env_steps)` continues one: metrics.csv keeps its rows up to the checkpoint's env steps
+    and TensorBoard purges the events after them, so both continue where the checkpoint stopped.
+    """
+
+    def __init__(
+        self, path: Path, config: RunConfig, tensorboard: bool = True, overwrite: bool = False, _resume_at: int = -1
+    ) -> None:
         self.path = path
         self.checkpoints = path / "checkpoints"
+        resuming = _resume_at >= 0
+        if not resuming:
+            check_new_run_folder(path, overwrite)
         self.checkpoints.mkdir(parents=True, exist_ok=True)
         (path / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+        kept = [row for row in _read_rows(path) if float(row["env_steps"]) <= _resume_at] if resuming else []
         self._csv_file = (path / "metrics.csv").open("w", newline="")
         self._csv = csv.DictWriter(self._csv_file, fieldnames=METRIC_COLUMNS)
         self._csv.writeheader()
+        self._csv.writerows(kept)
         self._csv_file.flush()
         self._tensorboard = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tensorboard = SummaryWriter(log_dir=str(path))
+            # purge_step drops events logged after the checkpoint by the run that was stopped.
+            self._tensorboard = SummaryWriter(log_dir=str(path), purge_step=_resume_at + 1 if resuming else None)
+
+    @classmethod
+    def resume(cls, path: Path, config: RunConfig, env_steps: int, tensorboard: bool = True) -> RunFolder:
+        """Reopen the run folder `path` to continue it from a checkpoint taken at `env_steps`."""
+        return cls(path, config, tensorboard=tensorboard, _resume_at=env_steps)
+
+    @property
+    def resume_checkpoint(self) -> Path:
+        """The checkpoint `--resume` continues from: the whole state of the run, rewritten after every epoch."""
+        return self.checkpoints / SERIAL_CHECKPOINT
 
     def log_epoch(self, metrics: EpochMetrics) -> None:
-        row = {name: getattr(metrics, name) for name in METRIC_COLUMNS}
+        row = metrics.as_row()
         self._csv.writerow(row)
         self._csv_file.flush()
         if self._tensorboard is not None:
@@ -139,6 +197,49 @@ class RunFolder:
         self._csv_file.close()
         if self._tensorboard is not None:
             self._tensorboard.close()
+
+
+class RunFolderExistsError(ConfigError):
+    """A new run was pointed at a folder that holds one."""
+
+
+def check_new_run_folder(path: Path, overwrite: bool) -> None:
+    """Refuse a folder that holds a run (it has metrics.csv), or with `overwrite` clear what the run wrote."""
+    if not (path / "metrics.csv").exists():
+        return
+    if not overwrite:
+        raise RunFolderExistsError(
+            f"{path} already holds a run: continue it with --resume {path}, replace it with --overwrite, "
+            "or choose another --run-dir"
+        )
+    _clear_run(path)
+
+
+def _read_rows(path: Path) -> list[dict[str, str]]:
+    if not (path / "metrics.csv").is_file():
+        return []
+    with (path / "metrics.csv").open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def _clear_run(path: Path) -> None:
+    """Remove what a run writes into its folder (and nothing else the user may keep there)."""
+    import shutil
+
+    for name in ("config.json", "metrics.csv"):
+        (path / name).unlink(missing_ok=True)
+    for events in path.glob("events.out.tfevents.*"):
+        events.unlink()
+    for folder in ("checkpoints", "logs"):
+        shutil.rmtree(path / folder, ignore_errors=True)
+
+
+def load_run_config(path: Path) -> RunConfig:
+    """The resolved config of the run folder `path`."""
+    file = path / "config.json"
+    if not file.is_file():
+        raise ConfigError(f"{path} is not a run folder: it has no config.json")
+    return RunConfig.from_dict(json.loads(file.read_text()))
 
 
 def read_metrics(path: Path) -> list[dict[str, float]]:

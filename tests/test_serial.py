@@ -68,6 +68,8 @@ def test_serial_run_holds_the_samples_per_insert_ratio_and_writes_the_run_folder
         [
             "train",
             "--serial",
+            "--preset",
+            "single-worker",
             "--env",
             "FetchReach-v4",
             "--steps",
@@ -91,7 +93,7 @@ def test_serial_run_holds_the_samples_per_insert_ratio_and_writes_the_run_folder
     # Reverb's zero-error line: (inserted - min_size) * ratio samples, in whole batches of 256.
     expected_updates = int((600 - config.schedule.min_replay_transitions) * config.schedule.samples_per_insert // 256)
     assert rows[-1]["updates"] == pytest.approx(expected_updates, abs=1)
-    assert (run / "checkpoints" / "latest.pt").is_file()
+    assert (run / "checkpoints" / "resume.pt").is_file()
     assert list(run.glob("events.out.tfevents.*"))
 
 

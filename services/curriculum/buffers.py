@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+
+from dcrl.checkpoint import array_to_tensor, tensor_to_array
 
 
 class GoalBuffer:
@@ -45,3 +49,17 @@ class GoalBuffer:
         if self._size < self.capacity:
             return self._goals[: self._size].copy()
         return np.concatenate([self._goals[self._next :], self._goals[: self._next]])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"goals": array_to_tensor(self._goals), "next": self._next, "size": self._size}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        goals = tensor_to_array(state["goals"])
+        if goals.shape != self._goals.shape:
+            raise ValueError(
+                f"goal buffer checkpoint holds shape {goals.shape}; this buffer is {self._goals.shape}: "
+                "build it with the checkpoint's buffer size and task"
+            )
+        self._goals[:] = goals
+        self._next = int(state["next"])
+        self._size = int(state["size"])

@@ -6,11 +6,12 @@ is one more class with these three methods.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from dcrl import seeding
+from dcrl.checkpoint import array_to_tensor, tensor_to_array
 from dcrl.config import CurriculumConfig, RunConfig, Strategy
 from dcrl.data import CurriculumState, Episode
 from dcrl.envs import TaskSpec
@@ -39,6 +40,14 @@ class GoalStrategy(Protocol):
 
     def state(self) -> CurriculumState:
         """What actors and learner should use now."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs (tensors and plain values, for a weights-only checkpoint)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from `state_dict`."""
         ...
 
 
@@ -124,6 +133,35 @@ class DensityCurriculum:
             augmentation_goals=augmentation_goals,
         )
 
+    def state_dict(self) -> dict[str, Any]:
+        # The density models need no saving: `refit` fits both anew from the buffers before it uses them.
+        return {
+            "strategy": Strategy.DCRL.value,
+            "achieved_goal_buffer": self.achieved_goal_buffer.state_dict(),
+            "desired_goal_buffer": self.desired_goal_buffer.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "version": self.version,
+            "test_success": self.test_success,
+            "test_success_window": self.test_success_window.state_dict(),
+            "episodes_since_fit": self.episodes_since_fit,
+            "selected_goals": array_to_tensor(self.selected_goals),
+            "augmented_goals": array_to_tensor(self.augmented_goals),
+            "exploration_goals": array_to_tensor(self.exploration_goals),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        _check_strategy(state, Strategy.DCRL)
+        self.achieved_goal_buffer.load_state_dict(state["achieved_goal_buffer"])
+        self.desired_goal_buffer.load_state_dict(state["desired_goal_buffer"])
+        self.rng.bit_generator.state = state["rng"]
+        self.version = int(state["version"])
+        self.test_success = _check_success_rate(float(state["test_success"]))
+        self.test_success_window.load_state_dict(state["test_success_window"])
+        self.episodes_since_fit = int(state["episodes_since_fit"])
+        self.selected_goals = tensor_to_array(state["selected_goals"])
+        self.augmented_goals = tensor_to_array(state["augmented_goals"])
+        self.exploration_goals = tensor_to_array(state["exploration_goals"])
+
     def refit(self) -> None:
         """Refit both density models and select B_ag, B_aug and the exploration goals anew."""
         config = self.config
@@ -195,6 +233,21 @@ class NoCurriculum:
             test_success=self.test_success,
             exploration_goals=_no_goals(self.task.goal_dim),
             augmentation_goals=_no_goals(self.task.goal_dim),
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"strategy": Strategy.HER.value, "test_success": self.test_success}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        _check_strategy(state, Strategy.HER)
+        self.test_success = _check_success_rate(float(state["test_success"]))
+
+
+def _check_strategy(state: dict[str, Any], expected: Strategy) -> None:
+    if state.get("strategy") != expected.value:
+        raise ValueError(
+            f"curriculum checkpoint is of strategy {state.get('strategy')!r}, this run's is {expected.value!r}: "
+            "resume a run with the strategy it was started with"
         )
 
 

@@ -6,7 +6,6 @@ The serial trainer calls this directly; the learner service wraps it with Zenoh.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +13,7 @@ import numpy as np
 import torch
 
 from dcrl import seeding
+from dcrl.checkpoint import load_checkpoint, save_atomically
 from dcrl.config import RunConfig, Strategy
 from dcrl.data import Episode, PolicySnapshot
 from dcrl.envs import RewardFunction
@@ -139,10 +139,9 @@ class Learner:
         self.snapshots_taken += 1
         return self.ddpg.snapshot(self.snapshots_taken)
 
-    def save(self, path: str | Path, include_replay: bool = True) -> None:
-        """Write everything needed to resume (written to a temporary file first, so a crash leaves the old one)."""
-        path = Path(path)
-        state: dict[str, Any] = {
+    def state_dict(self, include_replay: bool = True) -> dict[str, Any]:
+        """Everything needed to resume, as tensors and plain values (loadable with torch.load(weights_only=True))."""
+        return {
             "format": CHECKPOINT_FORMAT,
             "config": self.config.to_dict(),
             "ddpg": self.ddpg.state_dict(),
@@ -152,15 +151,11 @@ class Learner:
             "augmentation_goals": torch.from_numpy(self.augmentation_goals),
             "replay": self.buffer.state_dict() if include_replay else None,
         }
-        temporary = path.with_name(path.name + ".tmp")
-        torch.save(state, temporary)
-        os.replace(temporary, path)
 
-    def load(self, path: str | Path) -> None:
-        """Resume from `save`; a checkpoint saved without replay leaves this learner's buffer as it is."""
-        state = torch.load(Path(path), weights_only=True)
+    def load_state_dict(self, state: dict[str, Any], where: str = "checkpoint") -> None:
+        """Resume from `state_dict`; one saved without replay leaves this learner's buffer as it is."""
         if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{path} is not a learner checkpoint of format {CHECKPOINT_FORMAT}")
+            raise ValueError(f"{where} is not a learner checkpoint of format {CHECKPOINT_FORMAT}")
         saved = RunConfig.from_dict(state["config"])
         for what, mine, theirs in (
             ("env_id", self.config.env_id, saved.env_id),
@@ -169,7 +164,7 @@ class Learner:
         ):
             if mine != theirs:
                 raise ValueError(
-                    f"{path} was saved with {what} = {theirs}, this learner has {mine}: "
+                    f"{where} was saved with {what} = {theirs}, this learner has {mine}: "
                     "build the learner from the checkpoint's config to resume it"
                 )
         self.ddpg.load_state_dict(state["ddpg"])
@@ -179,3 +174,10 @@ class Learner:
         self.augmentation_goals = state["augmentation_goals"].numpy().copy()
         if state["replay"] is not None:
             self.buffer.load_state_dict(state["replay"])
+
+    def save(self, path: str | Path, include_replay: bool = True) -> None:
+        """Write `state_dict` to `path` atomically: a crash mid-write leaves the previous file whole."""
+        save_atomically(self.state_dict(include_replay), Path(path))
+
+    def load(self, path: str | Path) -> None:
+        self.load_state_dict(load_checkpoint(Path(path)), where=str(path))

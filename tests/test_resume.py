@@ -1,0 +1,179 @@
+"""Presets, run folders that refuse to be overwritten, and runs that resume exactly where they stopped."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dcrl.checkpoint import load_checkpoint, save_atomically
+from dcrl.cli import app, build_config
+from dcrl.config import RunConfig, Strategy
+from dcrl.errors import ConfigError
+from dcrl.presets import preset_names, preset_settings
+from dcrl.runs import RunFolder, RunFolderExistsError, read_metrics
+from dcrl.serial import SerialTrainer
+
+# Wall time and rates differ between any two runs; everything else in metrics.csv must match exactly.
+TIMING_COLUMNS = {"wall_seconds", "episodes_per_second", "updates_per_second"}
+
+
+def test_the_paper_preset_is_the_paper_regime_of_16_workers():
+    config = RunConfig.from_preset("paper", {"env_id": "FetchPush-v4"})
+    assert config.preset == "paper"
+    assert config.ddpg.batch_size == 16 * 256 and config.curriculum.augmented_transitions == 16 * 128
+    # 40 updates of 4,096 per cycle of 16 workers x 2 rollouts x 50 steps.
+    assert config.schedule.samples_per_insert == pytest.approx(40 * 4096 / (16 * 2 * 50))
+    assert config.schedule.eval_every_env_steps == 1600 * 50 and config.schedule.eval_episodes == 160
+    assert config.alpha == 0.5
+    assert RunConfig.from_preset("paper", {"env_id": "FetchSlide-v4"}).alpha == 0.2
+
+
+def test_the_single_worker_preset_is_the_built_in_defaults():
+    preset = RunConfig.from_preset("single-worker", {"env_id": "FetchSlide-v4"}).resolved()
+    plain = dataclasses.replace(RunConfig(env_id="FetchSlide-v4"), preset="single-worker").resolved()
+    assert preset == plain
+
+
+def test_presets_layer_under_the_config_file_and_the_flags(tmp_path):
+    file = tmp_path / "run.toml"
+    file.write_text('preset = "paper"\n[ddpg]\nbatch_size = 1024\n')
+    config = build_config(file, {"schedule": {"eval_episodes": 7}})
+    assert config.preset == "paper" and config.ddpg.batch_size == 1024  # the file beats the preset
+    assert config.schedule.eval_episodes == 7 and config.schedule.samples_per_insert == 102.4
+    assert build_config(file, {}, preset="single-worker").preset == "single-worker"  # the flag beats the file
+    assert build_config(None, {}).preset == "paper"  # dcrl train's default
+
+
+def test_an_unknown_preset_is_refused_with_the_known_ones():
+    with pytest.raises(ConfigError, match="allowed: paper, single-worker"):
+        preset_settings("papr", "FetchPush-v4")
+    assert {"paper", "single-worker"} <= set(preset_names())
+    result = CliRunner().invoke(app, ["train", "--preset", "nope", "--serial"])
+    assert result.exit_code == 2 and "allowed: paper, single-worker" in result.output
+
+
+def tiny(path: Path, strategy: Strategy = Strategy.DCRL, steps: int = 1200) -> RunConfig:
+    return RunConfig.from_preset(
+        "single-worker",
+        {
+            "env_id": "FetchPush-v4",
+            "seed": 3,
+            "run_dir": str(path),
+            "curriculum": {"strategy": strategy.value, "refit_every_episodes": 4},
+            "ddpg": {"batch_size": 64, "hidden_size": 32},
+            "replay": {"capacity": 5000},
+            "schedule": {"total_env_steps": steps, "eval_every_env_steps": 300, "eval_episodes": 2},
+            "torch_threads": 1,
+        },
+    ).resolved()
+
+
+def train(config: RunConfig, stop_at: int | None = None) -> SerialTrainer:
+    assert config.run_dir is not None
+    trainer = SerialTrainer(config, RunFolder(config.run_dir, config, tensorboard=False))
+    try:
+        trainer.run(stop_early=(lambda: trainer.env_steps >= stop_at) if stop_at is not None else None)
+    finally:
+        trainer.close()
+        trainer.run_folder.close()  # type: ignore[union-attr]
+    return trainer
+
+
+def resume(config: RunConfig) -> SerialTrainer:
+    assert config.run_dir is not None
+    trainer = SerialTrainer(config)
+    try:
+        trainer.resume(config.run_dir / "checkpoints" / "resume.pt")
+        trainer.run_folder = RunFolder.resume(config.run_dir, config, trainer.env_steps, tensorboard=False)
+        trainer.run()
+    finally:
+        trainer.close()
+        if trainer.run_folder is not None:
+            trainer.run_folder.close()
+    return trainer
+
+
+def without_timing(rows: list[dict[str, float]]) -> list[dict[str, float]]:
+    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
+
+
+@pytest.mark.parametrize("strategy", [Strategy.DCRL, Strategy.HER])
+def test_a_serial_run_stopped_mid_epoch_and_resumed_has_the_metrics_of_an_uninterrupted_one(tmp_path, strategy):
+    torch.set_num_threads(1)
+    whole = train(tiny(tmp_path / "whole", strategy))
+    cut = tiny(tmp_path / "cut", strategy)
+    stopped = train(cut, stop_at=500)  # mid-epoch: the open epoch's tally goes into the checkpoint
+    assert stopped.env_steps == 500 and [r["env_steps"] for r in read_metrics(cut.run_dir)] == [300]
+    resumed = resume(cut)
+    rows = read_metrics(cut.run_dir)
+    assert [r["env_steps"] for r in rows] == [300, 600, 900, 1200]
+    assert without_timing(rows) == without_timing(read_metrics(whole.run_folder.path))  # type: ignore[union-attr]
+    assert resumed.learner.updates == whole.learner.updates
+    for name, tensor in whole.learner.ddpg.actor.state_dict().items():
+        torch.testing.assert_close(resumed.learner.ddpg.actor.state_dict()[name], tensor, rtol=0, atol=0)
+    assert resumed.snapshot.version == whole.snapshot.version  # policy versions continue
+
+
+def test_resume_drops_metrics_rows_written_after_the_checkpoint(tmp_path):
+    config = tiny(tmp_path / "run", steps=600)
+    train(config)
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "resume.pt")
+    # A crash between an epoch's row and its checkpoint: the row of a later epoch is on disk, its checkpoint not.
+    with (tmp_path / "run" / "metrics.csv").open("a") as handle:
+        handle.write(",".join(["900"] + ["0"] * (len(read_metrics(config.run_dir)[0]) - 1)) + "\n")
+    folder = RunFolder.resume(config.run_dir, config, int(state["env_steps"]), tensorboard=False)
+    folder.close()
+    assert [r["env_steps"] for r in read_metrics(config.run_dir)] == [300, 600]
+
+
+def test_a_new_run_refuses_a_folder_that_holds_one_and_names_resume_and_overwrite(tmp_path):
+    config = tiny(tmp_path / "run", steps=300)
+    train(config)
+    with pytest.raises(RunFolderExistsError, match="--resume .*--overwrite"):
+        RunFolder(config.run_dir, config, tensorboard=False)  # type: ignore[arg-type]
+    RunFolder(config.run_dir, config, tensorboard=False, overwrite=True).close()  # type: ignore[arg-type]
+    assert read_metrics(config.run_dir) == [] and not (config.run_dir / "checkpoints" / "resume.pt").exists()
+
+
+def test_an_interrupted_checkpoint_write_leaves_the_previous_one_whole(tmp_path, monkeypatch):
+    path = tmp_path / "state.pt"
+    save_atomically({"step": torch.tensor(1)}, path)
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError):
+        save_atomically({"step": torch.tensor(2)}, path)
+    assert int(load_checkpoint(path)["step"]) == 1
+
+
+def test_a_checkpoint_holding_code_is_refused(tmp_path):
+    path = tmp_path / "evil.pt"
+    torch.save({"payload": Path("x")}, path)  # any object beyond tensors and plain values
+    with pytest.raises(Exception, match="(?i)weights_only|unsupported|global"):
+        load_checkpoint(path)
+
+
+def test_dcrl_train_resume_continues_the_run_and_refuses_other_settings(tmp_path):
+    run = tmp_path / "run"
+    common = ["--env", "FetchReach-v4", "--eval-episodes", "2", "--eval-every", "300", "--run-dir", str(run)]
+    runner = CliRunner()
+    first = runner.invoke(app, ["train", "--serial", "--preset", "single-worker", "--steps", "300", *common])
+    assert first.exit_code == 0, first.output
+    again = runner.invoke(app, ["train", "--serial", "--preset", "single-worker", "--steps", "300", *common])
+    assert again.exit_code == 2 and "--resume" in again.output and "--overwrite" in again.output
+    mixed = runner.invoke(app, ["train", "--serial", "--resume", str(run), "--seed", "4"])
+    assert mixed.exit_code == 2 and "only --steps" in mixed.output
+    resumed = runner.invoke(app, ["train", "--serial", "--resume", str(run), "--steps", "600"])
+    assert resumed.exit_code == 0, resumed.output
+    assert "resuming at 300 env steps" in resumed.output
+    assert [r["env_steps"] for r in read_metrics(run)] == [300, 600]
+    assert json.loads((run / "config.json").read_text())["schedule"]["total_env_steps"] == 600
+    not_serial = runner.invoke(app, ["train", "--resume", str(tmp_path / "nothing")])
+    assert not_serial.exit_code == 2 and "no config.json" in not_serial.output
