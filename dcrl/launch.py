@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dcrl.config import RunConfig
+from dcrl.errors import ConfigError
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
-from dcrl.runs import default_run_dir
+from dcrl.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir
 from dcrl.services.runtime import PARENT_PID_VARIABLE, Inbox, ServiceRuntime
 
 log = logging.getLogger("dcrl.launch")
@@ -112,15 +113,17 @@ class LocalRun:
             *extra,
         ]
 
-    def start(self) -> None:
+    def start(self, resume: bool = False) -> None:
+        """Start every service; with `resume` the learner and the curriculum continue from their checkpoints."""
         self.path.mkdir(parents=True, exist_ok=True)
         (self.path / "config.json").write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
         environment = {**os.environ, PARENT_PID_VARIABLE: str(os.getpid())}
         logs = self.path / "logs"
         logs.mkdir(exist_ok=True)
+        again = ("--resume",) if resume else ()
         commands = {
-            "curriculum": self.service_command("curriculum"),
-            "learner": self.service_command("learner", "--run-dir", str(self.path)),
+            "curriculum": self.service_command("curriculum", "--run-dir", str(self.path), *again),
+            "learner": self.service_command("learner", "--run-dir", str(self.path), *again),
             "actors": self.service_command("actor", "--n", str(self.config.actor.n_actors), "--first-id", "0"),
         }
         for name, command in commands.items():
@@ -154,9 +157,25 @@ class LocalRun:
                     continue
 
 
-def run_local(config: RunConfig, path: Path | None = None, progress_interval: float = 2.0) -> int:
-    """Run the whole system on this machine until the step budget, Ctrl-C or a failed service; the exit code."""
+def run_local(
+    config: RunConfig,
+    path: Path | None = None,
+    progress_interval: float = 2.0,
+    resume: bool = False,
+    overwrite: bool = False,
+) -> int:
+    """Run the whole system on this machine until the step budget, Ctrl-C or a failed service; the exit code.
+
+    A new run refuses a folder that holds one (unless `overwrite`); `resume` continues the run in the folder.
+    """
     path = path or config.run_dir or default_run_dir(config)
+    if resume:
+        checkpoints = (LEARNER_CHECKPOINT, CURRICULUM_CHECKPOINT)
+        missing = [name for name in checkpoints if not (path / "checkpoints" / name).is_file()]
+        if missing:
+            raise ConfigError(f"--resume: {path} has no {', '.join(missing)} (was it a --serial run?)")
+    else:
+        check_new_run_folder(path, overwrite)
     local = LocalRun(config, path)
     print(
         f"run {local.run}: {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}, "
@@ -165,7 +184,7 @@ def run_local(config: RunConfig, path: Path | None = None, progress_interval: fl
     )
     session = SessionConfig(loopback_port=local.port)
     code = 0
-    local.start()
+    local.start(resume)
     try:
         with ServiceRuntime("launcher", "0", Keys(local.run), session) as runtime:
             statuses = Inbox("launcher status", capacity=1024)

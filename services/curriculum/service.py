@@ -7,10 +7,13 @@ It feeds every valid episode and test result to the strategy, and publishes the 
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
+from dcrl.checkpoint import load_checkpoint, save_atomically
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState
 from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_test_result, encode_curriculum
+from dcrl.runs import CURRICULUM_CHECKPOINT
 from dcrl.services.runtime import Inbox, ServiceRuntime
 
 from .strategy import GoalStrategy, make_goal_strategy
@@ -19,7 +22,13 @@ log = logging.getLogger("dcrl.curriculum")
 
 
 class CurriculumService:
-    def __init__(self, config: RunConfig, runtime: ServiceRuntime, strategy: GoalStrategy | None = None) -> None:
+    def __init__(
+        self,
+        config: RunConfig,
+        runtime: ServiceRuntime,
+        strategy: GoalStrategy | None = None,
+        checkpoint: Path | None = None,
+    ) -> None:
         self.config = config
         self.runtime = runtime
         self.task = config.task
@@ -30,6 +39,20 @@ class CurriculumService:
         self.episodes_seen = 0
         self.published: CurriculumState | None = None
         self.payload: bytes | None = None
+        self.checkpoint = checkpoint
+
+    def save_checkpoint(self) -> None:
+        if self.checkpoint is not None:
+            state = {"strategy": self.strategy.state_dict(), "episodes_seen": self.episodes_seen}
+            save_atomically(state, self.checkpoint)
+
+    def resume(self) -> None:
+        """Continue from the checkpoint: the goal buffers, selections, p_s window and generator of the strategy."""
+        if self.checkpoint is None:
+            raise ValueError("--resume needs the run folder (--run-dir) that holds the curriculum's checkpoint")
+        state = load_checkpoint(self.checkpoint)
+        self.strategy.load_state_dict(state["strategy"])
+        self.episodes_seen = int(state["episodes_seen"])
 
     def declare(self) -> None:
         keys = self.runtime.keys
@@ -54,6 +77,7 @@ class CurriculumService:
             if result is not None:
                 self.strategy.observe_test_success(result.success_rate, result.episodes)
                 log.info("test success %.2f at %d env steps", result.success_rate, result.env_steps)
+                self.save_checkpoint()  # once an epoch: a restarted curriculum loses at most one epoch of goals
             message = self.test_results.get_nowait()
         self.publish_if_changed()
 
@@ -78,10 +102,20 @@ class CurriculumService:
         }
 
 
-def run_curriculum(config: RunConfig, runtime: ServiceRuntime) -> None:
-    service = CurriculumService(config, runtime)
+def run_curriculum(
+    config: RunConfig, runtime: ServiceRuntime, run_dir: Path | None = None, resume: bool = False
+) -> None:
+    """Serve the curriculum until stopped; with a run folder it checkpoints there, and `resume` continues from it."""
+    checkpoint = run_dir / "checkpoints" / CURRICULUM_CHECKPOINT if run_dir is not None else None
+    if checkpoint is not None:
+        checkpoint.parent.mkdir(parents=True, exist_ok=True)
+    service = CurriculumService(config, runtime, checkpoint=checkpoint)
+    if resume:
+        service.resume()
+        log.info("resumed after %d episodes", service.episodes_seen)
     service.declare()
     while not runtime.should_stop():
         service.step(wait=0.05)
         runtime.publish_status(service.status())
+    service.save_checkpoint()
     runtime.publish_status(service.status(), force=True)

@@ -12,9 +12,11 @@ import collections
 import dataclasses
 import logging
 import time
+from typing import Any
 
 import torch
 
+from dcrl.checkpoint import load_checkpoint, save_atomically
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, Episode, PolicySnapshot, TestResult
 from dcrl.envs import make_env, make_reward_function
@@ -34,7 +36,7 @@ from dcrl.protocol import (
     encode_policy,
     encode_test_result,
 )
-from dcrl.runs import EpochMetrics, EpochTally, RunFolder
+from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, EpochTally, RunFolder
 from dcrl.seeding import evaluation_env_seed, evaluation_rng
 from dcrl.services.actor.policy import Policy
 from dcrl.services.actor.rollout import evaluate
@@ -44,6 +46,8 @@ from .learner import Learner
 from .rate_limiter import run_rate_limiter
 
 log = logging.getLogger("dcrl.learner")
+
+LEARNER_SERVICE_CHECKPOINT_FORMAT = 1
 
 
 class LearnerService:
@@ -69,6 +73,7 @@ class LearnerService:
         self.tally = EpochTally()
         self.last_eval_steps = -1
         self.next_eval = min(config.schedule.eval_every_env_steps, config.schedule.total_env_steps)
+        self.next_checkpoint = config.schedule.checkpoint_every_env_steps
         self.started = time.perf_counter()
         self._credits_sent = 0.0
 
@@ -223,7 +228,6 @@ class LearnerService:
 
     def run_until_done(self) -> None:
         schedule = self.config.schedule
-        next_checkpoint = schedule.checkpoint_every_env_steps
         batch = self.config.ddpg.batch_size
         while not self.runtime.should_stop() and not self.done():
             inserted = self.insert_allowed()
@@ -233,27 +237,82 @@ class LearnerService:
             if self.env_steps >= self.next_eval and self.limiter.updates_owed(batch) == 0:
                 self.evaluate()
                 self.next_eval = min(self.next_eval + schedule.eval_every_env_steps, schedule.total_env_steps)
-            if self.run_folder is not None and self.env_steps >= next_checkpoint:
-                next_checkpoint += schedule.checkpoint_every_env_steps
+                self.save_resume_checkpoint()
+            if self.run_folder is not None and self.env_steps >= self.next_checkpoint:
+                self.next_checkpoint += schedule.checkpoint_every_env_steps
                 self.learner.save(self.run_folder.checkpoint_path(self.env_steps), include_replay=False)
             self.runtime.publish_status(self.status())
         if self.done():
             self.broadcast(self.learner.snapshot())
             self.runtime.publish_status(self.status(), force=True)
             self.runtime.publish_stop(self.done_reason())
+        self.save_resume_checkpoint()
+
+    # --- resume ----------------------------------------------------------------------------------------------------
+
+    def save_resume_checkpoint(self) -> None:
+        """The whole learner (replay included) and every counter, so `dcrl learner --resume` continues the run.
+
+        Episodes waiting in the inbox are not saved: they were never inserted, so no counter has seen them.
+        """
         if self.run_folder is not None:
-            self.learner.save(self.run_folder.checkpoints / "latest.pt", include_replay=False)
+            save_atomically(self.state_dict(), self.run_folder.checkpoints / LEARNER_CHECKPOINT)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": LEARNER_SERVICE_CHECKPOINT_FORMAT,
+            "learner": self.learner.state_dict(include_replay=True),
+            "limiter": self.limiter.state_dict(),
+            "env_steps": self.env_steps,
+            "episodes_inserted": self.episodes_inserted,
+            "test_success": self.test_success,
+            "last_eval_steps": self.last_eval_steps,
+            "next_eval": self.next_eval,
+            "next_checkpoint": self.next_checkpoint,
+            "tally": self.tally.state_dict(),
+            "eval_env_rng": self.eval_env.unwrapped.np_random.bit_generator.state,  # type: ignore[attr-defined]
+            "eval_rng": self.eval_rng.bit_generator.state,
+            "wall_seconds": time.perf_counter() - self.started,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from `state_dict`, before `declare`: the first broadcast then carries the next policy version."""
+        if state.get("format") != LEARNER_SERVICE_CHECKPOINT_FORMAT:
+            raise ValueError(f"not a learner-service checkpoint of format {LEARNER_SERVICE_CHECKPOINT_FORMAT}")
+        self.learner.load_state_dict(state["learner"])
+        self.limiter.load_state_dict(state["limiter"])
+        self.env_steps = int(state["env_steps"])
+        self.episodes_inserted = int(state["episodes_inserted"])
+        self.test_success = float(state["test_success"])
+        self.last_eval_steps = int(state["last_eval_steps"])
+        # A longer budget on resume moves the last epoch out to the new budget.
+        self.next_eval = min(int(state["next_eval"]), self.config.schedule.total_env_steps)
+        if self.next_eval <= self.last_eval_steps:
+            self.next_eval = min(
+                self.last_eval_steps + self.config.schedule.eval_every_env_steps, self.config.schedule.total_env_steps
+            )
+        self.next_checkpoint = int(state["next_checkpoint"])
+        self.tally = EpochTally.from_state(state["tally"])
+        self.eval_env.unwrapped.np_random.bit_generator.state = state["eval_env_rng"]  # type: ignore[attr-defined]
+        self.eval_rng.bit_generator.state = state["eval_rng"]
+        self.started = time.perf_counter() - float(state["wall_seconds"])
 
     def close(self) -> None:
         self.eval_env.close()
 
 
-def run_learner(config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None) -> None:
+def run_learner(config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None, resume: bool = False) -> None:
+    """Serve the learner until the run is done or stopped; with `resume`, continue from the run folder's checkpoint."""
     config = config.resolved()  # automatic torch threads and device become concrete here
     assert config.torch_threads is not None
     torch.set_num_threads(config.torch_threads)
     service = LearnerService(config, runtime, run)
     try:
+        if resume:
+            if run is None:
+                raise ValueError("--resume needs the run folder (--run-dir) that holds the learner's checkpoint")
+            service.load_state_dict(load_checkpoint(run.checkpoints / LEARNER_CHECKPOINT))
+            log.info("resumed at %d env steps, policy version %d", service.env_steps, service.learner.snapshots_taken)
         service.declare()
         service.run_until_done()
     finally:
