@@ -88,7 +88,7 @@ class Progress:
 class LocalRun:
     """The processes of one embedded run and how to stop them."""
 
-    def __init__(self, config: RunConfig, path: Path, log_level: str = "warning") -> None:
+    def __init__(self, config: RunConfig, path: Path, log_level: str = "info") -> None:
         self.config = config
         self.path = path
         self.run = run_name_for(path)

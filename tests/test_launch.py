@@ -106,3 +106,39 @@ def test_every_service_command_says_what_it_does():
         result = CliRunner().invoke(app, [name, "--help"], terminal_width=200)
         assert result.exit_code == 0
         assert summary[:30] in " ".join(result.output.split()), result.output
+
+
+def dcrl_train(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "dcrl", "train", *args], capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+def test_a_distributed_run_resumes_with_its_versions_and_counters_continuing(tmp_path):
+    from dcrl.checkpoint import load_checkpoint
+    from dcrl.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, read_metrics
+
+    run = tmp_path / "run"
+    first = dcrl_train(
+        *("--preset", "single-worker", "--env", "FetchReach-v4", "--steps", "1000", "--eval-every", "500"),
+        *("--eval-episodes", "2", "--samples-per-insert", "8", "--run-dir", str(run)),
+    )
+    assert first.returncode == 0, first.stdout + first.stderr
+    learner_state = load_checkpoint(run / "checkpoints" / LEARNER_CHECKPOINT)
+    curriculum_state = load_checkpoint(run / "checkpoints" / CURRICULUM_CHECKPOINT)
+    assert learner_state["env_steps"] == 1000 and curriculum_state["episodes_seen"] >= 20
+    versions_before = learner_state["learner"]["snapshots_taken"]
+
+    refused = dcrl_train("--preset", "single-worker", "--env", "FetchReach-v4", "--run-dir", str(run))
+    assert refused.returncode == 2 and "--resume" in refused.stderr and "--overwrite" in refused.stderr
+
+    second = dcrl_train("--resume", str(run), "--steps", "2000")
+    assert second.returncode == 0, second.stdout + second.stderr
+    rows = read_metrics(run)
+    assert [row["env_steps"] for row in rows] == [500, 1000, 1500, 2000]
+    assert rows[2]["updates"] > rows[1]["updates"] and rows[2]["episodes"] == 30  # counters go on, not from 0
+    resumed = load_checkpoint(run / "checkpoints" / LEARNER_CHECKPOINT)
+    assert resumed["learner"]["snapshots_taken"] > versions_before  # policy versions continue upwards
+    assert load_checkpoint(run / "checkpoints" / CURRICULUM_CHECKPOINT)["episodes_seen"] >= 40
+    learner_log = (run / "logs" / "learner.log").read_text()
+    assert "resumed at 1000 env steps" in learner_log
