@@ -1,10 +1,16 @@
 """Learning tests: minutes each, left out of the default run. `bash scripts/test.sh -m slow` runs them.
 
-DCRL_PUSH_STEPS sets the env-step budget of the FetchPush comparison (default 60,000).
+The FetchPush test is the one to run after a change to the algorithm (under an hour on 2 cores, alone):
+
+    bash scripts/test.sh -m slow -k paper_preset
+
+DCRL_PUSH_STEPS sets its env-step budget (default 800,000) and DCRL_COMPARE_STEPS the budget of the serial against
+distributed comparison (default 60,000).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -18,7 +24,9 @@ from dcrl.serial import SerialTrainer
 pytestmark = pytest.mark.slow
 
 
-def config_for(env_id: str, steps: int, eval_every: int, eval_episodes: int, seed: int = 0):
+def config_for(
+    env_id: str, steps: int, eval_every: int, eval_episodes: int, seed: int = 0, preset: str = "single-worker"
+):
     return build_config(
         None,
         {
@@ -30,6 +38,7 @@ def config_for(env_id: str, steps: int, eval_every: int, eval_episodes: int, see
                 "eval_episodes": eval_episodes,
             },
         },
+        preset=preset,
     )
 
 
@@ -49,7 +58,7 @@ def test_distributed_fetch_reach_with_two_actors_reaches_090(tmp_path):
 
 
 def test_distributed_fetch_push_learns_as_well_as_serial_at_equal_env_steps(tmp_path):
-    steps = int(os.environ.get("DCRL_PUSH_STEPS", "60000"))
+    steps = int(os.environ.get("DCRL_COMPARE_STEPS", "60000"))
     config = config_for("FetchPush-v4", steps, max(steps // 10, 1000), 20)
     serial = SerialTrainer(config)
     serial_curve = [epoch.test_success for epoch in serial.run()]
@@ -60,3 +69,18 @@ def test_distributed_fetch_push_learns_as_well_as_serial_at_equal_env_steps(tmp_
     # Same seed, same samples-per-insert: the last three epochs agree within the noise of 20-episode tests.
     tail_serial, tail_distributed = np.mean(serial_curve[-3:]), np.mean(distributed_curve[-3:])
     assert abs(tail_serial - tail_distributed) <= 0.2, (serial_curve, distributed_curve)
+
+
+def test_the_paper_preset_learns_fetch_push_with_her():
+    """The paper's regime takes FetchPush-v4 off the floor: test success >= 0.5 (40 test episodes).
+
+    The budget is what the measured runs justify: HER under this preset first reached 0.5 at 700,000 env steps in
+    the run of docs/results.md ("Learning at the paper's scale"); the test stops at the first epoch that gets there.
+    """
+    steps = int(os.environ.get("DCRL_PUSH_STEPS", "800000"))
+    config = config_for("FetchPush-v4", steps, 20_000, 40, seed=2, preset="paper")
+    config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, stop_at_test_success=0.5))
+    trainer = SerialTrainer(config)
+    history = trainer.run()
+    trainer.close()
+    assert max(epoch.test_success for epoch in history) >= 0.5, [(e.env_steps, e.test_success) for e in history]
