@@ -177,3 +177,38 @@ def test_dcrl_train_resume_continues_the_run_and_refuses_other_settings(tmp_path
     assert json.loads((run / "config.json").read_text())["schedule"]["total_env_steps"] == 600
     not_serial = runner.invoke(app, ["train", "--resume", str(tmp_path / "nothing")])
     assert not_serial.exit_code == 2 and "no config.json" in not_serial.output
+
+
+def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resumes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "dcrl", "train", "--serial", "--preset", "single-worker", "--env", "FetchReach-v4"]
+        + ["--steps", "1000000", "--eval-every", "200", "--eval-episodes", "1", "--run-dir", str(run)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while not (run / "checkpoints" / "resume.pt").is_file():  # the first epoch is done and checkpointed
+            assert process.poll() is None and time.monotonic() < deadline, (
+                process.stdout.read() if process.stdout else ""
+            )
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 0, output
+    assert "SIGTERM" in output and f"dcrl train --serial --resume {run}" in output
+    state = load_checkpoint(run / "checkpoints" / "resume.pt")
+    rows = read_metrics(run)
+    assert state["env_steps"] >= rows[-1]["env_steps"] >= 200  # saved at the round it stopped after, not an epoch
+    assert state["env_steps"] < 1_000_000
