@@ -19,6 +19,9 @@ ratios, each rate the median round.
 
 from __future__ import annotations
 
+import dcrl  # first: it chooses the OpenMP wait policy, which torch's OpenMP reads once, when torch loads
+
+# isort: split
 import argparse
 import os
 import statistics
@@ -182,6 +185,7 @@ def main() -> None:
     out = Output()
     out(f"$ python {' '.join(sys.argv)}")
     out(f"load average at start (1, 5, 15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    out(f"dcrl {dcrl.__version__}, torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     per_round = max(1, args.updates // args.rounds)
     executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prefetch")
 
