@@ -42,7 +42,8 @@ def first_reaching(rows: list[dict[str, float]], target: float) -> dict[str, flo
 
 
 def summarize(folders: dict[str, Path], targets: list[float]) -> None:
-    print(f"{'run':<24} {'env steps':>10} {'wall min':>8} {'last':>5}  " + "  ".join(f"to {t:.2f}" for t in targets))
+    header = f"{'run':<24} {'env steps':>10} {'wall min':>8} {'s/1k steps':>10} {'last':>5}  "
+    print(header + "  ".join(f"to {t:.2f}" for t in targets))
     for name, folder in folders.items():
         if not (folder / "metrics.csv").is_file():
             print(f"{name:<24} (no metrics yet)")
@@ -57,10 +58,9 @@ def summarize(folders: dict[str, Path], targets: list[float]) -> None:
             row = first_reaching(rows, target)
             reached.append(f"{int(row['env_steps']):,d} steps / {row['wall_seconds'] / 60:.1f} min" if row else "-")
         minutes = last["wall_seconds"] / 60
-        print(
-            f"{name:<24} {int(last['env_steps']):>10,d} {minutes:>8.1f} {last['test_success']:>5.2f}  "
-            + "  ".join(reached)
-        )
+        per_thousand = 1000 * last["wall_seconds"] / last["env_steps"]
+        cells = f"{int(last['env_steps']):>10,d} {minutes:>8.1f} {per_thousand:>10.2f} {last['test_success']:>5.2f}  "
+        print(f"{name:<24} {cells}" + "  ".join(reached))
     print()
     steps = sorted(
         {int(row["env_steps"]) for f in folders.values() if (f / "metrics.csv").is_file() for row in read_metrics(f)}
