@@ -168,6 +168,10 @@ def device_contenders(
     }
 
 
+OPENMP_VARIABLES = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
+"""Printed with the results: how OpenMP threads wait decides 2-thread rates on a shared machine."""
+
+
 class Output:
     """Print, and keep the lines for --out."""
 
@@ -185,7 +189,9 @@ def main() -> None:
     out = Output()
     out(f"$ python {' '.join(sys.argv)}")
     out(f"load average at start (1, 5, 15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    out(f"dcrl {dcrl.__version__}, torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
+    openmp = ", ".join(f"{name}={os.environ[name]}" for name in OPENMP_VARIABLES if name in os.environ)
+    group = Path("/proc/self/autogroup").read_text().strip() if Path("/proc/self/autogroup").exists() else "none"
+    out(f"dcrl {dcrl.__version__}, torch {torch.__version__}, {openmp}, scheduler group {group}")
     per_round = max(1, args.updates // args.rounds)
     executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prefetch")
 
