@@ -59,6 +59,9 @@ class DDPGConfig:
     normalizer_clip: float = 5.0
     normalizer_eps: float = 0.01
     """Lower bound of the normalizers' standard deviation."""
+    target_update_interval: int = 40
+    """Updates between target-network updates (target <- polyak target + (1 - polyak) online): baselines applies
+    it once per cycle of 40 updates, the timing polyak 0.95 was tuned for; 1 updates after every step."""
 
 
 @dataclass(frozen=True)
@@ -217,6 +220,7 @@ class RunConfig:
         _positive_int("ddpg.batch_size", ddpg.batch_size)
         _positive_int("ddpg.hidden_size", ddpg.hidden_size)
         _positive_int("ddpg.hidden_layers", ddpg.hidden_layers)
+        _positive_int("ddpg.target_update_interval", ddpg.target_update_interval)
         _open_interval("ddpg.gamma", ddpg.gamma, 0.0, 1.0)
         _closed_interval("ddpg.polyak", ddpg.polyak, 0.0, 1.0)
         _positive("ddpg.actor_lr", ddpg.actor_lr)

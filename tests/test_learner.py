@@ -156,7 +156,7 @@ def test_critic_target_is_clipped_to_the_return_range():
 
 
 def test_target_networks_move_by_polyak_once_per_interval():
-    ddpg = DDPG(PUSH, SMALL_NETS, seed=0, target_update_interval=3)
+    ddpg = DDPG(PUSH, dataclasses.replace(SMALL_NETS, target_update_interval=3), seed=0)
     before = [p.clone() for p in ddpg.target_actor.parameters()]
     rng = np.random.default_rng(5)
     for _ in range(2):
@@ -172,7 +172,7 @@ def test_same_seed_gives_identical_weights_after_ten_updates():
     batches = [random_batch(np.random.default_rng(i)) for i in range(10)]
     runs = []
     for seed in (7, 7, 8):
-        ddpg = DDPG(PUSH, SMALL_NETS, seed=seed, target_update_interval=4)
+        ddpg = DDPG(PUSH, dataclasses.replace(SMALL_NETS, target_update_interval=4), seed=seed)
         for batch in batches:
             ddpg.update(batch)
         runs.append(ddpg)

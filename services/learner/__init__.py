@@ -1,7 +1,7 @@
 """The learner core as plain library code: normalizers, episode replay, HER and transition augmentation, DDPG,
 the `Learner` that ties them together, and the samples-per-insert rate limiter. No transport lives here."""
 
-from .ddpg import DDPG, TARGET_UPDATE_INTERVAL, UpdateMetrics
+from .ddpg import DDPG, UpdateMetrics
 from .learner import Learner
 from .networks import Actor, Critic, actor_weights_to_numpy, load_actor_weights
 from .normalizer import RunningNormalizer, normalize_with_stats
@@ -20,7 +20,6 @@ from .sampling import (
 
 __all__ = [
     "DDPG",
-    "TARGET_UPDATE_INTERVAL",
     "Actor",
     "Critic",
     "EpisodeReplayBuffer",

@@ -5,10 +5,10 @@
 - Actor loss -Q(s, pi(s), g) + action_l2 * mean((pi(s) / max_action)^2).
 - Both losses come from the same parameters (the actor's from the critic before this step's critic update), as
   baselines computes both gradients in one pass and then applies them.
-- Target networks: target <- polyak * target + (1 - polyak) * online, applied once every `target_update_interval`
+- Target networks: target <- polyak * target + (1 - polyak) * online, applied once every `ddpg.target_update_interval`
   updates. We chose baselines' timing, once per cycle of n_batches = 40 updates, because polyak = 0.95 was tuned for
   it: applied after every update, the targets would keep only 0.95^40 ~ 0.13 of themselves per cycle instead of
-  0.95. `target_update_interval=1` is the per-update (Lillicrap et al.) variant, a one-argument switch.
+  0.95. `target_update_interval = 1` is the per-update (Lillicrap et al.) variant, one setting away.
 - Observation and goal normalizers are part of the model: they are updated from the new episodes (see
   `update_normalizers`), saved with it and published with the actor's weights.
 - Device: networks, optimizers, the normalizers' mean and std and the batches live on `device` (the CPU or a GPU).
@@ -32,9 +32,6 @@ from dcrl.envs import TaskSpec
 from .networks import Actor, Critic, actor_weights_to_numpy, init_weights
 from .normalizer import RunningNormalizer
 from .sampling import TransitionBatch, her_future_goals
-
-TARGET_UPDATE_INTERVAL = 40
-"""Updates between target-network updates: baselines' n_batches per cycle. Set 1 to update after every step."""
 
 MAX_ACTION = 1.0
 """Actions are in [-1, 1] for every Fetch task."""
@@ -81,9 +78,9 @@ class DDPG:
         config: DDPGConfig,
         seed: int,
         relabel_probability: float = 0.8,
-        target_update_interval: int = TARGET_UPDATE_INTERVAL,
         device: torch.device | str = "cpu",
     ) -> None:
+        target_update_interval = config.target_update_interval
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval = {target_update_interval}; it must be an integer >= 1")
         if not 0.0 <= relabel_probability <= 1.0:
