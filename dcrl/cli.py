@@ -473,9 +473,12 @@ def plot(
     run_dirs: Annotated[list[Path], typer.Argument(help="Run folders (each with config.json and metrics.csv).")],
     out: Annotated[Path, typer.Option("--out", help="Figure file: .png or .pdf.")] = Path("curves.png"),
     title: Annotated[str, typer.Option(help="Figure title; default the task id.")] = "",
+    epochs: Annotated[
+        bool, typer.Option("--epochs", help="x axis in epochs of the runs' preset (the paper's: 80,000 env steps).")
+    ] = False,
 ) -> None:
     """Plot learning curves of run folders: mean test success and standard error across seeds, per method."""
-    from dcrl.plots import load_curves, plot_curves
+    from dcrl.plots import load_curves, plot_curves, preset_epoch_env_steps
 
     missing = [str(d) for d in run_dirs if not (d / "config.json").is_file() or not (d / "metrics.csv").is_file()]
     if missing:
@@ -487,7 +490,11 @@ def plot(
     curves = load_curves(run_dirs)
     if not title:
         title = json.loads((run_dirs[0] / "config.json").read_text())["env_id"]
-    plot_curves(curves, title, out)
+    try:
+        epoch_env_steps = preset_epoch_env_steps(run_dirs) if epochs else None
+    except ValueError as error:
+        raise fail(str(error)) from None
+    plot_curves(curves, title, out, epoch_env_steps)
     for curve in curves:
         typer.echo(
             f"{curve.label:<28} {curve.seeds} seeds, final {curve.mean[-1]:.2f} +- {curve.standard_error[-1]:.2f} "

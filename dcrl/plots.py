@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from dcrl.config import RunConfig, Strategy
+from dcrl.presets import preset_settings
 from dcrl.runs import read_metrics
 
 
@@ -66,8 +67,25 @@ def load_curves(run_dirs: list[Path]) -> list[Curve]:
     return [aggregate(curves, label) for label, curves in sorted(groups.items())]
 
 
-def plot_curves(curves: list[Curve], title: str, out: Path) -> None:
-    """A PNG or PDF (by `out`'s suffix) of the curves; needs matplotlib (`pip install -e '.[plot]'`)."""
+def preset_epoch_env_steps(run_dirs: list[Path]) -> int:
+    """The env steps of one epoch of the runs' preset (the paper's: 1,600 episodes = 80,000 env steps).
+
+    The runs may have been tested more often than once an epoch (`--eval-every`); their epoch is the preset's.
+    """
+    epochs = set()
+    for run_dir in run_dirs:
+        config = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+        epochs.add(int(preset_settings(config.preset, config.env_id)["schedule"]["eval_every_env_steps"]))
+    if len(epochs) != 1:
+        raise ValueError(f"the runs come from presets with different epochs ({sorted(epochs)} env steps)")
+    return epochs.pop()
+
+
+def plot_curves(curves: list[Curve], title: str, out: Path, epoch_env_steps: int | None = None) -> None:
+    """A PNG or PDF (by `out`'s suffix) of the curves; needs matplotlib (`pip install -e '.[plot]'`).
+
+    With `epoch_env_steps` the x axis counts epochs of that many env steps, as the paper's figures do.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -75,9 +93,10 @@ def plot_curves(curves: list[Curve], title: str, out: Path) -> None:
 
     figure, axes = plt.subplots(figsize=(5.0, 3.6))
     for curve in curves:
-        line = axes.plot(curve.env_steps, curve.mean, label=f"{curve.label} ({curve.seeds} seeds)")[0]
+        x = curve.env_steps / epoch_env_steps if epoch_env_steps else curve.env_steps
+        line = axes.plot(x, curve.mean, label=f"{curve.label} ({curve.seeds} seeds)")[0]
         axes.fill_between(
-            curve.env_steps,
+            x,
             curve.mean - curve.standard_error,
             curve.mean + curve.standard_error,
             color=line.get_color(),
@@ -85,7 +104,7 @@ def plot_curves(curves: list[Curve], title: str, out: Path) -> None:
             linewidth=0,
         )
     axes.set_title(title)
-    axes.set_xlabel("env steps")
+    axes.set_xlabel(f"epoch ({epoch_env_steps:,d} env steps)" if epoch_env_steps else "env steps")
     axes.set_ylabel("test success rate")
     axes.set_ylim(-0.02, 1.02)
     axes.grid(alpha=0.3)

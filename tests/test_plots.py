@@ -60,3 +60,14 @@ def test_plot_command_groups_seeds_and_writes_the_figure(tmp_path):
 def test_plot_refuses_folders_that_are_not_runs(tmp_path):
     result = CliRunner().invoke(app, ["plot", str(tmp_path)])
     assert result.exit_code == 2 and "not run folders" in result.output
+
+
+def test_epochs_are_those_of_the_runs_preset_and_mixed_epochs_are_refused(tmp_path):
+    from dcrl.plots import preset_epoch_env_steps
+
+    paper = RunConfig.from_preset("paper", {"schedule": {"eval_every_env_steps": 20_000}})  # tested 4x an epoch
+    write_run(tmp_path / "paper-s0", paper, [0.1])
+    assert preset_epoch_env_steps([tmp_path / "paper-s0"]) == 80_000  # the paper's 1,600 episodes of 50 steps
+    write_run(tmp_path / "single-s0", RunConfig.from_preset("single-worker"), [0.1])
+    with pytest.raises(ValueError, match="different epochs"):
+        preset_epoch_env_steps([tmp_path / "paper-s0", tmp_path / "single-s0"])
