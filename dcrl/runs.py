@@ -133,6 +133,16 @@ def _mean(total: float, count: int) -> float:
     return total / count if count else 0.0
 
 
+def next_evaluation(last_evaluated_at: int, every: int, budget: int) -> int:
+    """The env steps of the next evaluation: the next multiple of `every` after the last one, or the budget's end.
+
+    Derived from the last evaluation rather than counted forward, so a run extended past its old budget (evaluated
+    off the grid at its old end) goes back onto the grid of epochs that other seeds' curves share.
+    `last_evaluated_at` is -1 before the first evaluation.
+    """
+    return min((max(last_evaluated_at, 0) // every + 1) * every, budget)
+
+
 def default_run_dir(config: RunConfig) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     name = config.env_id.replace("/", "_")

@@ -26,7 +26,7 @@ from dcrl.checkpoint import load_checkpoint, save_atomically, snapshot_from_stat
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, Episode
 from dcrl.envs import make_env, make_reward_function
-from dcrl.runs import EpochMetrics, EpochTally, RunFolder
+from dcrl.runs import EpochMetrics, EpochTally, RunFolder, next_evaluation
 from dcrl.services.actor.policy import Policy
 from dcrl.services.actor.rollout import ExplorationNoise, evaluate, run_episode
 from dcrl.services.curriculum import make_goal_strategy
@@ -61,13 +61,18 @@ class SerialTrainer:
         self.env_steps = 0
         self.episodes = 0
         self.test_success = 0.0
-        self.next_eval = schedule.eval_every_env_steps
+        self.last_eval_steps = -1
         self.next_checkpoint = schedule.checkpoint_every_env_steps
         self.tally = EpochTally()
         self.seconds_before = 0.0  # wall time of the run before this process resumed it
         self._started = time.perf_counter()
         self.history: list[EpochMetrics] = []
         self._between_rounds = True
+
+    @property
+    def next_eval(self) -> int:
+        schedule = self.config.schedule
+        return next_evaluation(self.last_eval_steps, schedule.eval_every_env_steps, schedule.total_env_steps)
 
     @property
     def wall_seconds(self) -> float:
@@ -133,10 +138,10 @@ class SerialTrainer:
         if self.run_folder is not None and self.env_steps >= self.next_checkpoint:
             self.learner.save(self.run_folder.checkpoint_path(self.env_steps), include_replay=False)
             self.next_checkpoint += schedule.checkpoint_every_env_steps
-        if self.env_steps < self.next_eval and self.env_steps < schedule.total_env_steps:
+        if self.env_steps < self.next_eval:
             self._between_rounds = True
             return None
-        self.next_eval += schedule.eval_every_env_steps
+        self.last_eval_steps = self.env_steps
         self.evaluate()
         metrics = self.tally.close(
             self.env_steps,
@@ -203,7 +208,7 @@ class SerialTrainer:
             "env_steps": self.env_steps,
             "episodes": self.episodes,
             "test_success": self.test_success,
-            "next_eval": self.next_eval,
+            "last_eval_steps": self.last_eval_steps,
             "next_checkpoint": self.next_checkpoint,
             "tally": self.tally.state_dict(),
             "wall_seconds": self.wall_seconds,
@@ -234,7 +239,7 @@ class SerialTrainer:
         self.env_steps = int(state["env_steps"])
         self.episodes = int(state["episodes"])
         self.test_success = float(state["test_success"])
-        self.next_eval = int(state["next_eval"])
+        self.last_eval_steps = int(state["last_eval_steps"])
         self.next_checkpoint = int(state["next_checkpoint"])
         self.tally = EpochTally.from_state(state["tally"])
         self.seconds_before = float(state["wall_seconds"])

@@ -212,3 +212,16 @@ def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resum
     rows = read_metrics(run)
     assert state["env_steps"] >= rows[-1]["env_steps"] >= 200  # saved at the round it stopped after, not an epoch
     assert state["env_steps"] < 1_000_000
+
+
+def test_a_run_extended_past_its_budget_goes_back_onto_the_epoch_grid(tmp_path):
+    from dcrl.runs import next_evaluation
+
+    assert [next_evaluation(at, 300, 1000) for at in (-1, 0, 300, 900)] == [300, 300, 600, 1000]
+    assert next_evaluation(1000, 300, 1500) == 1200  # after an off-grid evaluation at the old budget
+    config = tiny(tmp_path / "run", steps=1000)
+    train(config)
+    assert [r["env_steps"] for r in read_metrics(config.run_dir)] == [300, 600, 900, 1000]
+    longer = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, total_env_steps=1500))
+    resume(longer)
+    assert [r["env_steps"] for r in read_metrics(config.run_dir)] == [300, 600, 900, 1000, 1200, 1500]

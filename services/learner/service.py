@@ -36,7 +36,7 @@ from dcrl.protocol import (
     encode_policy,
     encode_test_result,
 )
-from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, EpochTally, RunFolder
+from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, EpochTally, RunFolder, next_evaluation
 from dcrl.seeding import evaluation_env_seed, evaluation_rng
 from dcrl.services.actor.policy import Policy
 from dcrl.services.actor.rollout import evaluate
@@ -72,7 +72,6 @@ class LearnerService:
         self.test_success = 0.0
         self.tally = EpochTally()
         self.last_eval_steps = -1
-        self.next_eval = min(config.schedule.eval_every_env_steps, config.schedule.total_env_steps)
         self.next_checkpoint = config.schedule.checkpoint_every_env_steps
         self.started = time.perf_counter()
         self._credits_sent = 0.0
@@ -197,6 +196,11 @@ class LearnerService:
         log.info("epoch at %d env steps: test success %.2f", self.env_steps, self.test_success)
         return metrics
 
+    @property
+    def next_eval(self) -> int:
+        schedule = self.config.schedule
+        return next_evaluation(self.last_eval_steps, schedule.eval_every_env_steps, schedule.total_env_steps)
+
     def status(self) -> dict[str, float]:
         return {
             "env_steps": float(self.env_steps),
@@ -236,7 +240,6 @@ class LearnerService:
             self.receive(wait=0.0 if inserted or trained else 0.02)
             if self.env_steps >= self.next_eval and self.limiter.updates_owed(batch) == 0:
                 self.evaluate()
-                self.next_eval = min(self.next_eval + schedule.eval_every_env_steps, schedule.total_env_steps)
                 self.save_resume_checkpoint()
             if self.run_folder is not None and self.env_steps >= self.next_checkpoint:
                 self.next_checkpoint += schedule.checkpoint_every_env_steps
@@ -267,7 +270,6 @@ class LearnerService:
             "episodes_inserted": self.episodes_inserted,
             "test_success": self.test_success,
             "last_eval_steps": self.last_eval_steps,
-            "next_eval": self.next_eval,
             "next_checkpoint": self.next_checkpoint,
             "tally": self.tally.state_dict(),
             "eval_env_rng": self.eval_env.unwrapped.np_random.bit_generator.state,  # type: ignore[attr-defined]
@@ -285,12 +287,6 @@ class LearnerService:
         self.episodes_inserted = int(state["episodes_inserted"])
         self.test_success = float(state["test_success"])
         self.last_eval_steps = int(state["last_eval_steps"])
-        # A longer budget on resume moves the last epoch out to the new budget.
-        self.next_eval = min(int(state["next_eval"]), self.config.schedule.total_env_steps)
-        if self.next_eval <= self.last_eval_steps:
-            self.next_eval = min(
-                self.last_eval_steps + self.config.schedule.eval_every_env_steps, self.config.schedule.total_env_steps
-            )
         self.next_checkpoint = int(state["next_checkpoint"])
         self.tally = EpochTally.from_state(state["tally"])
         self.eval_env.unwrapped.np_random.bit_generator.state = state["eval_env_rng"]  # type: ignore[attr-defined]
