@@ -49,7 +49,7 @@ def load_config_file(path: Path) -> dict[str, Any]:
 
 
 def build_config(
-    config_file: Path | None, overrides: dict[str, Any], preset: str | None = None, serial: bool = False
+    config_file: Path | None, overrides: dict[str, Any], preset: str | None = None, actors_share_machine: bool = False
 ) -> RunConfig:
     """The defaults, then the preset, then the file, then the flags (only those given); validated.
 
@@ -65,7 +65,7 @@ def build_config(
     settings.pop("preset", None)
     if not isinstance(name, str):
         raise ConfigError(f"preset = {name!r}; allowed: {', '.join(preset_names())}")
-    return RunConfig.from_preset(name, settings).resolved(serial=serial)
+    return RunConfig.from_preset(name, settings).resolved(actors_share_machine)
 
 
 def fail(message: str) -> typer.Exit:
@@ -121,12 +121,15 @@ def train(
         given = {
             name: value
             for name, value in locals().items()
-            if name not in ("resume", "steps", "serial") and value not in (None, False)
+            if name not in ("resume", "steps", "serial", "device") and value is not None and value is not False
         }
         if given:
-            raise fail(f"--resume continues a run with its own config.json; it takes only --steps, not {sorted(given)}")
+            raise fail(
+                "--resume continues a run with its own config.json; it takes only --steps and --device, "
+                f"not {sorted(given)}"
+            )
         try:
-            config = resumed_config(resume, steps)
+            config = resumed_config(resume, steps, device)
         except ConfigError as error:
             raise fail(str(error)) from None
         if serial:
@@ -165,7 +168,7 @@ def train(
                 },
             },
             preset=preset,
-            serial=serial,
+            actors_share_machine=not serial,
         )
         config.check_device()  # all of this run's services start on this machine, the learner among them
     except ConfigError as error:
@@ -186,13 +189,18 @@ def train(
         raise typer.Exit(code=code)
 
 
-def resumed_config(run_dir: Path, steps: int | None) -> RunConfig:
-    """The config of the run in `run_dir`, with a new step budget if one is given."""
+def resumed_config(run_dir: Path, steps: int | None, device: str | None = None) -> RunConfig:
+    """The config of the run in `run_dir`, with a new step budget and a new device if they are given.
+
+    The device may change (a run started on a GPU continues on a CPU): checkpoints hold host tensors.
+    """
     from dcrl.runs import load_run_config
 
     config = dataclasses.replace(load_run_config(run_dir), run_dir=run_dir)
     if steps is not None:
         config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, total_env_steps=steps))
+    if device is not None:
+        config = dataclasses.replace(config, device=device)
     return config.resolved()
 
 
@@ -324,10 +332,16 @@ def service_setup(
     zenoh_config: Path | None,
     port: int,
     log_level: str,
+    resume_dir: Path | None = None,
 ):
+    """The config, keys and session of a service; with `resume_dir`, the config is that run's own (or --config's)."""
     from dcrl.protocol import Keys
     from dcrl.services.runtime import configure_logging
 
+    if resume_dir is not None:
+        if env is not None or seed is not None:
+            raise fail("--resume continues the run with its own config.json: leave out --env and --seed")
+        config_file = config_file or resume_dir / "config.json"
     try:
         config = build_config(config_file, {"env_id": env, "seed": seed})
         keys = Keys(run)
@@ -360,10 +374,13 @@ def learner(
     from dcrl.services.learner.service import run_learner
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
+    if resume and run_dir is None:
+        raise fail("--resume needs --run-dir: the run folder that holds the learner's checkpoint")
     config, keys, session = service_setup(
-        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
+        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
     )
     path = run_dir or config.run_dir or default_run_dir(config)
+    state = None
     try:
         if resume:
             from dcrl.checkpoint import load_checkpoint
@@ -372,7 +389,8 @@ def learner(
             checkpoint = path / "checkpoints" / LEARNER_CHECKPOINT
             if not checkpoint.is_file():
                 raise ConfigError(f"--resume: {path} has no learner checkpoint ({checkpoint})")
-            folder = RunFolder.resume(path, config, int(load_checkpoint(checkpoint)["env_steps"]))
+            state = load_checkpoint(checkpoint)  # once: the service resumes from this state
+            folder = RunFolder.resume(path, config, int(state["env_steps"]))
         else:
             folder = RunFolder(path, config, overwrite=overwrite)
     except ConfigError as error:
@@ -380,7 +398,7 @@ def learner(
     try:
         with ServiceRuntime("learner", f"learner-{os.getpid()}", keys, session) as runtime:
             install_signal_handlers(runtime.request_stop)
-            run_learner(config, runtime, folder, resume=resume)
+            run_learner(config, runtime, folder, resume_state=state)
     finally:
         folder.close()
 
@@ -404,11 +422,11 @@ def curriculum(
     from dcrl.services.curriculum.service import run_curriculum
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
-    config, keys, session = service_setup(
-        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
-    )
     if resume and run_dir is None:
         raise fail("--resume needs --run-dir: the run folder that holds the curriculum's checkpoint")
+    config, keys, session = service_setup(
+        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
+    )
     with ServiceRuntime("curriculum", "0", keys, session) as runtime:
         install_signal_handlers(runtime.request_stop)
         run_curriculum(config, runtime, run_dir, resume=resume)

@@ -184,17 +184,18 @@ class RunConfig:
         """The explore ratio in force: the configured one, else the task's default."""
         return self.curriculum.alpha if self.curriculum.alpha is not None else self.task.default_alpha
 
-    def resolved(self, serial: bool = False) -> RunConfig:
+    def resolved(self, actors_share_machine: bool = False) -> RunConfig:
         """A validated copy with every task- and machine-dependent default filled in.
 
-        `serial`: the whole run is this one process (`dcrl train --serial`), so automatic torch threads take every
-        core; otherwise the actors' processes share the machine with the learner.
+        Automatic torch threads take every core of the learner's machine, less one per actor process when
+        `actors_share_machine` (the embedded `dcrl train`, which starts them beside the learner). A serial run's
+        actors act between updates, and a standalone `dcrl learner`'s actors may be anywhere, so both take every core.
         """
         self.validate()
         threads = self.torch_threads
         if threads is None:
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-            threads = cores if serial else max(1, cores - self.actor.n_actors)
+            threads = max(1, cores - self.actor.n_actors) if actors_share_machine else cores
         return dataclasses.replace(
             self,
             curriculum=dataclasses.replace(self.curriculum, alpha=self.alpha),

@@ -121,13 +121,23 @@ class LocalRun:
         logs = self.path / "logs"
         logs.mkdir(exist_ok=True)
         again = ("--resume",) if resume else ()
+        # Each launch of a run takes fresh actor ids, and with them fresh seed streams: a resumed run does not
+        # replay the first episodes' goals and noise of the run it continues.
+        launches_file = self.path / "checkpoints" / "launches"
+        launches = int(launches_file.read_text()) if resume and launches_file.is_file() else 0
+        launches_file.parent.mkdir(parents=True, exist_ok=True)
+        launches_file.write_text(f"{launches + 1}\n")
+        first_actor = str(launches * self.config.actor.n_actors)
         commands = {
             "curriculum": self.service_command("curriculum", "--run-dir", str(self.path), *again),
             "learner": self.service_command("learner", "--run-dir", str(self.path), *again),
-            "actors": self.service_command("actor", "--n", str(self.config.actor.n_actors), "--first-id", "0"),
+            "actors": self.service_command("actor", "--n", str(self.config.actor.n_actors), "--first-id", first_actor),
         }
         for name, command in commands.items():
-            output = (logs / f"{name}.log").open("w")
+            # Appended: a resumed run keeps the logs of the run it continues (a crash's among them).
+            output = (logs / f"{name}.log").open("a")
+            output.write(f"--- {'resumed' if resume else 'started'} {time.strftime('%Y-%m-%d %H:%M:%S')} ---\n")
+            output.flush()
             # A session of its own: a Ctrl-C in the terminal reaches the launcher only, which stops the services
             # in order instead of every process dying at once.
             self.processes[name] = subprocess.Popen(

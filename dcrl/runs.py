@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -168,11 +169,15 @@ class RunFolder:
         self.checkpoints.mkdir(parents=True, exist_ok=True)
         (path / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
         kept = [row for row in _read_rows(path) if float(row["env_steps"]) <= _resume_at] if resuming else []
-        self._csv_file = (path / "metrics.csv").open("w", newline="")
+        # The kept rows go to a new file that replaces the old one whole: a crash here loses no history.
+        temporary = path / "metrics.csv.tmp"
+        with temporary.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=METRIC_COLUMNS)
+            writer.writeheader()
+            writer.writerows(kept)
+        os.replace(temporary, path / "metrics.csv")
+        self._csv_file = (path / "metrics.csv").open("a", newline="")
         self._csv = csv.DictWriter(self._csv_file, fieldnames=METRIC_COLUMNS)
-        self._csv.writeheader()
-        self._csv.writerows(kept)
-        self._csv_file.flush()
         self._tensorboard = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -214,8 +219,9 @@ class RunFolderExistsError(ConfigError):
 
 
 def check_new_run_folder(path: Path, overwrite: bool) -> None:
-    """Refuse a folder that holds a run (it has metrics.csv), or with `overwrite` clear what the run wrote."""
-    if not (path / "metrics.csv").exists():
+    """Refuse a folder that holds a run (metrics.csv or a resume checkpoint), or with `overwrite` clear it."""
+    checkpoints = (SERIAL_CHECKPOINT, LEARNER_CHECKPOINT, CURRICULUM_CHECKPOINT)
+    if not (path / "metrics.csv").exists() and not any((path / "checkpoints" / name).exists() for name in checkpoints):
         return
     if not overwrite:
         raise RunFolderExistsError(

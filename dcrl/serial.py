@@ -37,7 +37,7 @@ SERIAL_CHECKPOINT_FORMAT = 1
 
 class SerialTrainer:
     def __init__(self, config: RunConfig, run: RunFolder | None = None) -> None:
-        self.config = config.resolved(serial=True)
+        self.config = config.resolved()
         self.run_folder = run
         assert self.config.torch_threads is not None  # resolved() chose them
         torch.set_num_threads(self.config.torch_threads)
@@ -68,6 +68,7 @@ class SerialTrainer:
         self._started = time.perf_counter()
         self.history: list[EpochMetrics] = []
         self._between_rounds = True
+        self._saved_at: tuple[int, int, int] | None = None
 
     @property
     def next_eval(self) -> int:
@@ -186,9 +187,13 @@ class SerialTrainer:
     # --- resume ----------------------------------------------------------------------------------------------------
 
     def save_resume_checkpoint(self) -> Path:
+        """Write the resume checkpoint, unless the one on disk already holds this very state (the replay is big)."""
         assert self.run_folder is not None
         path = self.run_folder.resume_checkpoint
-        save_atomically(self.state_dict(), path)
+        moment = (self.env_steps, self.learner.updates, self.last_eval_steps)
+        if moment != self._saved_at:
+            save_atomically(self.state_dict(), path)
+            self._saved_at = moment
         return path
 
     def state_dict(self) -> dict[str, Any]:
@@ -245,6 +250,7 @@ class SerialTrainer:
         self.seconds_before = float(state["wall_seconds"])
         self._started = time.perf_counter()
         self.history = [EpochMetrics.from_row(row) for row in state["history"]]
+        self._saved_at = (self.env_steps, self.learner.updates, self.last_eval_steps)
         # The curriculum state is a pure function of the strategy's, and both it and the policy were current
         # when the checkpoint was taken.
         self.curriculum = self.strategy.state()

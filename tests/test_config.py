@@ -97,13 +97,14 @@ def test_cli_refuses_an_unknown_strategy_choice():
 def test_torch_threads_are_the_cores_the_actors_leave_unless_given(monkeypatch):
     monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(8)), raising=False)
     assert RunConfig().torch_threads is None  # automatic by default
-    assert RunConfig().resolved().torch_threads == 8 - 2  # two actor processes share the machine
-    assert RunConfig().resolved(serial=True).torch_threads == 8  # one process: every core
-    assert RunConfig(actor=ActorConfig(n_actors=12)).resolved().torch_threads == 1
-    assert RunConfig(torch_threads=3).resolved(serial=True).torch_threads == 3
-    # config.json holds the number: a resolved config resolves to itself, also in the other mode.
-    assert build_config(None, {}, serial=True).torch_threads == 8
-    assert RunConfig.from_dict(RunConfig().resolved().to_dict()).resolved(serial=True).torch_threads == 6
+    # dcrl train starts two actor processes beside the learner; serial and standalone learners get every core.
+    assert RunConfig().resolved(actors_share_machine=True).torch_threads == 8 - 2
+    assert RunConfig().resolved().torch_threads == 8
+    assert RunConfig(actor=ActorConfig(n_actors=12)).resolved(actors_share_machine=True).torch_threads == 1
+    assert RunConfig(torch_threads=3).resolved(actors_share_machine=True).torch_threads == 3
+    assert build_config(None, {}).torch_threads == 8
+    # config.json holds the number: a resolved config resolves to itself on the services' side.
+    assert RunConfig.from_dict(RunConfig().resolved(actors_share_machine=True).to_dict()).resolved().torch_threads == 6
 
 
 @pytest.mark.parametrize("threads", [0, -2, True])

@@ -141,4 +141,6 @@ def test_a_distributed_run_resumes_with_its_versions_and_counters_continuing(tmp
     assert resumed["learner"]["snapshots_taken"] > versions_before  # policy versions continue upwards
     assert load_checkpoint(run / "checkpoints" / CURRICULUM_CHECKPOINT)["episodes_seen"] >= 40
     learner_log = (run / "logs" / "learner.log").read_text()
-    assert "resumed at 1000 env steps" in learner_log
+    assert f"resumed at 1000 env steps, policy version {versions_before}" in learner_log  # next broadcast: +1
+    assert (run / "checkpoints" / "launches").read_text().strip() == "2"  # the actors took fresh ids and seeds
+    assert learner_log.count("--- started") == 1 and learner_log.count("--- resumed") == 1  # logs kept

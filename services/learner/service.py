@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from dcrl.checkpoint import load_checkpoint, save_atomically
+from dcrl.checkpoint import save_atomically
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, Episode, PolicySnapshot, TestResult
 from dcrl.envs import make_env, make_reward_function
@@ -73,6 +73,7 @@ class LearnerService:
         self.tally = EpochTally()
         self.last_eval_steps = -1
         self.next_checkpoint = config.schedule.checkpoint_every_env_steps
+        self._saved_at: tuple[int, int, int] | None = None
         self.started = time.perf_counter()
         self._credits_sent = 0.0
 
@@ -258,8 +259,10 @@ class LearnerService:
 
         Episodes waiting in the inbox are not saved: they were never inserted, so no counter has seen them.
         """
-        if self.run_folder is not None:
+        moment = (self.env_steps, self.learner.updates, self.last_eval_steps)
+        if self.run_folder is not None and moment != self._saved_at:  # the replay is big: never write it twice
             save_atomically(self.state_dict(), self.run_folder.checkpoints / LEARNER_CHECKPOINT)
+            self._saved_at = moment
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -292,22 +295,23 @@ class LearnerService:
         self.eval_env.unwrapped.np_random.bit_generator.state = state["eval_env_rng"]  # type: ignore[attr-defined]
         self.eval_rng.bit_generator.state = state["eval_rng"]
         self.started = time.perf_counter() - float(state["wall_seconds"])
+        self._saved_at = (self.env_steps, self.learner.updates, self.last_eval_steps)
 
     def close(self) -> None:
         self.eval_env.close()
 
 
-def run_learner(config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None, resume: bool = False) -> None:
-    """Serve the learner until the run is done or stopped; with `resume`, continue from the run folder's checkpoint."""
+def run_learner(
+    config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None, resume_state: dict[str, Any] | None = None
+) -> None:
+    """Serve the learner until the run is done or stopped; with `resume_state` (its checkpoint), continue the run."""
     config = config.resolved()  # automatic torch threads and device become concrete here
     assert config.torch_threads is not None
     torch.set_num_threads(config.torch_threads)
     service = LearnerService(config, runtime, run)
     try:
-        if resume:
-            if run is None:
-                raise ValueError("--resume needs the run folder (--run-dir) that holds the learner's checkpoint")
-            service.load_state_dict(load_checkpoint(run.checkpoints / LEARNER_CHECKPOINT))
+        if resume_state is not None:
+            service.load_state_dict(resume_state)
             log.info("resumed at %d env steps, policy version %d", service.env_steps, service.learner.snapshots_taken)
         service.declare()
         service.run_until_done()
