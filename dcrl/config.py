@@ -1,8 +1,9 @@
 """One typed configuration for a run: every service and the serial trainer are built from a `RunConfig`.
 
-Defaults hold the paper's setup (Section V.B and `shared/notes/hyperparameters.md`). `validate` refuses a bad value
-at start with a message that names it and says what is allowed; `from_dict` refuses unknown keys the same way, so a
-typo in a config file is an error, not a silently ignored setting.
+Defaults hold the paper's setup (Section V.B) with one worker's schedule (the `single-worker` preset, README
+"Presets"). `validate` refuses a bad value at start with a message that names it and says what is allowed;
+`from_dict` refuses unknown keys the same way, so a typo in a config file is an error, not a silently ignored
+setting.
 """
 
 from __future__ import annotations

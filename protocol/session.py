@@ -189,7 +189,7 @@ class PublisherQoS:
     express: bool
 
 
-# Weights, episodes and the curriculum must arrive: DROP loses large messages under load (see shared/notes/zenoh.md),
+# Weights, episodes and the curriculum must arrive: DROP can lose large messages (100 KB to 10 MB) under load,
 # so they BLOCK the publisher instead. Status and metrics are periodic; the next one replaces a lost one.
 EPISODE_QOS = PublisherQoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA, zenoh.Reliability.RELIABLE, False)
 POLICY_QOS = PublisherQoS(zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA_HIGH, zenoh.Reliability.RELIABLE, False)

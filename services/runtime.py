@@ -1,7 +1,7 @@
 """What every dcrl service process shares at its Zenoh edge: inboxes, rejection counting, presence, status, stop.
 
-Zenoh runs subscriber callbacks on its own threads; a callback that blocks stalls every key of the session
-(shared/notes/zenoh.md). So callbacks here only copy the payload into a bounded queue or a latest-value slot and
+Zenoh runs subscriber callbacks on its own threads; a callback that blocks stalls every key of the session (and can
+make closing it time out). So callbacks here only copy the payload into a bounded queue or a latest-value slot and
 return; decoding, validation and all work happen on the service's own thread.
 """
 

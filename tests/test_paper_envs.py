@@ -1,6 +1,6 @@
-"""The paper's four new tasks (dcrl.envs.paper) against their specification in /work/shared/notes/envs.md.
+"""The paper's four new tasks (dcrl.envs.paper) against their specification in docs/tasks.md.
 
-The numbers below are envs.md's, written out again on purpose: the tests check the envs against the spec, not
+The numbers below are docs/tasks.md's, written out again on purpose: the tests check the envs against the spec, not
 against the constants the envs were built from.
 """
 

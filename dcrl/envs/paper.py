@@ -9,7 +9,7 @@ Importing this module registers them with gymnasium under the `dcrl/` namespace 
 | `dcrl/FetchPnPObstacle-v0`  | FetchPickAndPlace-v4       | a wall across the table between the start and the goals  |
 | `dcrl/FetchThrowBall-v0`    | a larger Fetch table scene | a bouncy ball held in the gripper, goals out of reach    |
 
-The geometry and the start and goal distributions are those of /work/shared/notes/envs.md (read from the first
+The geometry and the start and goal distributions are those of docs/tasks.md (read from the first
 author's public environment code); the scenes are this package's XML in `assets/`, which include gymnasium-robotics'
 own Fetch robot and materials (see `load_scene`). All four keep the Fetch observation (25-D), action (4-D), goal
 (3-D, the object's position), sparse reward (0 within 0.05 m of the goal, else -1), 20 substeps and 50 steps.

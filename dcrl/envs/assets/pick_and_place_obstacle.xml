@@ -1,7 +1,7 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
   FetchPnP-Obstacle (dcrl, paper Section V.A): the FetchPickAndPlace table with one wall across it at y = 0.8,
-  between the block's start (y below 0.74) and the goals (y above 0.85); see /work/shared/notes/envs.md.
+  between the block's start (y below 0.74) and the goals (y above 0.85); see docs/tasks.md.
 
   "shared.xml" and "robot.xml" are gymnasium-robotics' Fetch assets: dcrl.envs.paper.load_scene resolves these
   includes, and the mesh and texture folders, against the installed gymnasium-robotics before compiling.

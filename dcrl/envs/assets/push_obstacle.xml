@@ -1,7 +1,7 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
   FetchPush-Obstacle (dcrl, paper Section V.A): the FetchPush table split by two brick-like walls at x = 1.25,
-  leaving a 12 cm gap in the middle (y 0.69 to 0.81); see /work/shared/notes/envs.md.
+  leaving a 12 cm gap in the middle (y 0.69 to 0.81); see docs/tasks.md.
 
   "shared.xml" and "robot.xml" are gymnasium-robotics' Fetch assets: dcrl.envs.paper.load_scene resolves these
   includes, and the mesh and texture folders, against the installed gymnasium-robotics before compiling.

@@ -1,7 +1,7 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
   FetchThrowBall (dcrl, paper Section V.A): a larger table (x 0.70 to 1.95, y 0.30 to 1.20) in front of a robot whose
-  base is moved back (slide0 = 0.05, set by the env), and a light bouncy rubber ball; see /work/shared/notes/envs.md.
+  base is moved back (slide0 = 0.05, set by the env), and a light bouncy rubber ball; see docs/tasks.md.
 
   "shared.xml" and "robot.xml" are gymnasium-robotics' Fetch assets: dcrl.envs.paper.load_scene resolves these
   includes, and the mesh and texture folders, against the installed gymnasium-robotics before compiling.
