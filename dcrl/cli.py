@@ -208,7 +208,6 @@ def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False)
     """A serial run in config.run_dir; SIGINT or SIGTERM stop it after the current round with a checkpoint."""
     import signal
 
-    from dcrl.checkpoint import load_checkpoint
     from dcrl.runs import SERIAL_CHECKPOINT, RunFolder
     from dcrl.serial import SerialTrainer
 
@@ -221,9 +220,9 @@ def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False)
             if not checkpoint.is_file():
                 raise fail(f"{path} has no serial checkpoint ({checkpoint}); was it started without --serial?")
             try:
-                trainer.load_state_dict(load_checkpoint(checkpoint))
-            except (KeyError, ValueError, TypeError) as error:
-                raise fail(f"cannot resume from {checkpoint}: {error}") from None
+                trainer.resume(checkpoint)
+            except ValueError as error:
+                raise fail(str(error)) from None
             run = RunFolder.resume(path, trainer.config, trainer.env_steps)
             verb = f"resuming at {trainer.env_steps:,d} env steps"
         else:

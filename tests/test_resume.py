@@ -210,8 +210,12 @@ def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resum
     assert "SIGTERM" in output and f"dcrl train --serial --resume {run}" in output
     state = load_checkpoint(run / "checkpoints" / "resume.pt")
     rows = read_metrics(run)
-    assert state["env_steps"] >= rows[-1]["env_steps"] >= 200  # saved at the round it stopped after, not an epoch
+    assert state["env_steps"] >= rows[-1]["env_steps"] >= 200  # saved at the round it stopped after
     assert state["env_steps"] < 1_000_000
+    target = int(state["env_steps"]) + 200
+    resumed = CliRunner().invoke(app, ["train", "--serial", "--resume", str(run), "--steps", str(target)])
+    assert resumed.exit_code == 0, resumed.output
+    assert read_metrics(run)[-1]["env_steps"] == target and read_metrics(run)[: len(rows)] == rows
 
 
 def test_a_run_extended_past_its_budget_goes_back_onto_the_epoch_grid(tmp_path):
