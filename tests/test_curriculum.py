@@ -501,3 +501,26 @@ def test_make_goal_strategy_follows_the_config():
     assert dcrl.alpha == 0.2 and dcrl.state().epsilon == pytest.approx(0.2)
     her = make_goal_strategy(RunConfig(curriculum=CurriculumConfig(strategy=Strategy.HER)))
     assert isinstance(her, NoCurriculum) and isinstance(her, GoalStrategy)
+
+
+def test_a_curriculum_restored_from_its_state_dict_continues_exactly(tmp_path):
+    from dcrl.checkpoint import load_checkpoint, save_atomically
+
+    original = curriculum(episodes=23)  # mid refit interval: episodes_since_fit = 3
+    original.observe_test_success(0.25, 40)
+    save_atomically(original.state_dict(), tmp_path / "curriculum.pt")  # through a weights-only file, as resumed
+    restored = DensityCurriculum(dataclasses.replace(CurriculumConfig(refit_every_episodes=5)), PUSH, 0.5, seed=9)
+    restored.load_state_dict(load_checkpoint(tmp_path / "curriculum.pt"))
+    rng = np.random.default_rng(7)
+    for _ in range(12):  # two more refits, each drawing from the restored generator
+        episode = push_episode(rng)
+        original.observe_episode(episode)
+        restored.observe_episode(episode)
+    original.observe_test_success(0.5, 40)
+    restored.observe_test_success(0.5, 40)
+    a, b = original.state(), restored.state()
+    assert a.version == b.version and a.epsilon == b.epsilon == 0.5 * math.exp(-2 * 0.375)  # (10 + 20) / 80
+    np.testing.assert_array_equal(a.exploration_goals, b.exploration_goals)
+    np.testing.assert_array_equal(a.augmentation_goals, b.augmentation_goals)
+    with pytest.raises(ValueError, match="strategy 'dcrl'.*'her'"):
+        NoCurriculum(PUSH).load_state_dict(original.state_dict())

@@ -97,7 +97,6 @@ class DensityCurriculum:
         self.version = 0
         # p_s of epsilon: the success over the latest `test_success_window` test episodes, not the latest result.
         self.test_success_window = TestSuccessWindow(config.test_success_window)
-        self.test_success = 0.0  # no test yet: the agent is taken to fail every task goal, so epsilon = alpha
         self.episodes_since_fit = 0
         self.selected_goals = _no_goals(task.goal_dim)  # B_ag
         self.augmented_goals = _no_goals(task.goal_dim)  # B_aug
@@ -116,7 +115,11 @@ class DensityCurriculum:
 
     def observe_test_success(self, success_rate: float, episodes: int) -> None:
         self.test_success_window.add(_check_success_rate(success_rate), episodes)
-        self.test_success = self.test_success_window.success_rate()
+
+    @property
+    def test_success(self) -> float:
+        """p_s: the success over the window (0 before any test: every task goal is taken to fail, epsilon = alpha)."""
+        return self.test_success_window.success_rate()
 
     def state(self) -> CurriculumState:
         config = self.config
@@ -141,7 +144,6 @@ class DensityCurriculum:
             "desired_goal_buffer": self.desired_goal_buffer.state_dict(),
             "rng": self.rng.bit_generator.state,
             "version": self.version,
-            "test_success": self.test_success,
             "test_success_window": self.test_success_window.state_dict(),
             "episodes_since_fit": self.episodes_since_fit,
             "selected_goals": array_to_tensor(self.selected_goals),
@@ -155,7 +157,6 @@ class DensityCurriculum:
         self.desired_goal_buffer.load_state_dict(state["desired_goal_buffer"])
         self.rng.bit_generator.state = state["rng"]
         self.version = int(state["version"])
-        self.test_success = _check_success_rate(float(state["test_success"]))
         self.test_success_window.load_state_dict(state["test_success_window"])
         self.episodes_since_fit = int(state["episodes_since_fit"])
         self.selected_goals = tensor_to_array(state["selected_goals"])
