@@ -195,6 +195,11 @@ def run_local(
     session = SessionConfig(loopback_port=local.port)
     code = 0
     local.start(resume)
+
+    def terminate(signum: int, frame: object) -> None:  # SIGTERM (a scheduler, `kill`) stops the run as Ctrl-C does
+        raise KeyboardInterrupt
+
+    previous_handler = signal.signal(signal.SIGTERM, terminate)
     try:
         with ServiceRuntime("launcher", "0", Keys(local.run), session) as runtime:
             statuses = Inbox("launcher status", capacity=1024)
@@ -222,7 +227,7 @@ def run_local(
                         runtime.publish_stop("a service exited" if code else "done")
                         break
             except KeyboardInterrupt:
-                print("interrupted: stopping every service", flush=True)
+                print("interrupted: stopping every service (each checkpoints as it stops)", flush=True)
                 runtime.publish_stop("interrupted by user")
                 code = 130
             line = progress.line()
@@ -230,7 +235,10 @@ def run_local(
                 print(line, flush=True)
     finally:
         local.stop()
+        signal.signal(signal.SIGTERM, previous_handler)
     summary = path / "metrics.csv"
     if summary.is_file():
         print(f"metrics: {summary}", flush=True)
+    if code == 130:
+        print(f"continue with: dcrl train --resume {path}", flush=True)
     return code

@@ -81,7 +81,7 @@ def test_ctrl_c_stops_every_process_and_keeps_the_run_folder(tmp_path):
     launcher.send_signal(signal.SIGINT)
     output, _ = launcher.communicate(timeout=60)
     assert launcher.returncode == 130, "".join(lines) + output
-    assert "interrupted" in output
+    assert "interrupted" in output and f"continue with: dcrl train --resume {run}" in output
     time.sleep(1.0)
     assert not [pid for pid in services if alive(pid)]
     assert (run / "config.json").is_file() and (run / "logs" / "learner.log").is_file()
