@@ -74,11 +74,12 @@ def test_distributed_fetch_push_learns_as_well_as_serial_at_equal_env_steps(tmp_
 def test_the_paper_preset_learns_fetch_push_with_her():
     """The paper's regime takes FetchPush-v4 off the floor: test success >= 0.5 (40 test episodes).
 
-    The budget is what the measured runs justify: HER under this preset first reached 0.5 at 700,000 env steps in
-    the run of docs/results.md ("Learning at the paper's scale"); the test stops at the first epoch that gets there.
+    The budget is what the measured runs justify (docs/results.md, "Learning at the paper's scale"): HER under this
+    preset first reached 0.5 at 620,000 env steps with seed 0 (0.9 at 740,000), and at 700,000 in an earlier
+    embedded run with seed 2. The test stops at the first epoch that gets there.
     """
     steps = int(os.environ.get("DCRL_PUSH_STEPS", "800000"))
-    config = config_for("FetchPush-v4", steps, 20_000, 40, seed=2, preset="paper")
+    config = config_for("FetchPush-v4", steps, 20_000, 40, seed=0, preset="paper")
     config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, stop_at_test_success=0.5))
     trainer = SerialTrainer(config)
     history = trainer.run()
