@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -196,10 +197,16 @@ def run_local(
     code = 0
     local.start(resume)
 
-    def terminate(signum: int, frame: object) -> None:  # SIGTERM (a scheduler, `kill`) stops the run as Ctrl-C does
-        raise KeyboardInterrupt
+    # Ctrl-C and SIGTERM only set a flag that the loop reads: an exception raised at an arbitrary point could land
+    # inside a queue's lock or the Zenoh session's close and hang the launcher. A second signal stops at once.
+    interrupted = threading.Event()
 
-    previous_handler = signal.signal(signal.SIGTERM, terminate)
+    def request_stop(signum: int, frame: object) -> None:
+        if interrupted.is_set():
+            raise KeyboardInterrupt
+        interrupted.set()
+
+    previous_handlers = {signum: signal.signal(signum, request_stop) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         with ServiceRuntime("launcher", "0", Keys(local.run), session) as runtime:
             statuses = Inbox("launcher status", capacity=1024)
@@ -207,7 +214,7 @@ def run_local(
             progress = Progress()
             next_line = time.monotonic() + progress_interval
             try:
-                while not runtime.should_stop():
+                while not runtime.should_stop() and not interrupted.is_set():
                     message = statuses.get(timeout=0.2)
                     while message is not None:
                         status = runtime.rejections.decode(decode_status, message)
@@ -227,6 +234,8 @@ def run_local(
                         runtime.publish_stop("a service exited" if code else "done")
                         break
             except KeyboardInterrupt:
+                interrupted.set()
+            if interrupted.is_set():
                 print("interrupted: stopping every service (each checkpoints as it stops)", flush=True)
                 runtime.publish_stop("interrupted by user")
                 code = 130
@@ -235,7 +244,8 @@ def run_local(
                 print(line, flush=True)
     finally:
         local.stop()
-        signal.signal(signal.SIGTERM, previous_handler)
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
     summary = path / "metrics.csv"
     if summary.is_file():
         print(f"metrics: {summary}", flush=True)
