@@ -80,9 +80,7 @@ class Learner:
 
     def sample_batches(self, n: int) -> list[TransitionBatch]:
         """The next n training batches: batch_size HER transitions each, plus the augmented ones when they apply."""
-        per_batch = self.config.ddpg.batch_size + self.augmented_per_batch
-        chunk = self._sample_chunk(n)
-        return [chunk.rows(i * per_batch, (i + 1) * per_batch) for i in range(n)]
+        return self._sample_chunk(n).split(self.config.ddpg.batch_size + self.augmented_per_batch)
 
     def _sample_chunk(self, n: int) -> TransitionBatch:
         """The next n training batches as one chunk of rows (see `sample_training_chunk`)."""

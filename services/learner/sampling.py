@@ -35,6 +35,10 @@ class TransitionBatch:
     def __len__(self) -> int:
         return int(self.reward.shape[0])
 
+    def split(self, per_batch: int) -> list[TransitionBatch]:
+        """The consecutive batches of `per_batch` rows this chunk holds, as views (its length is a multiple)."""
+        return [self.rows(start, start + per_batch) for start in range(0, len(self), per_batch)]
+
     def rows(self, start: int, stop: int) -> TransitionBatch:
         """Transitions start..stop-1 as views (no copy)."""
         return TransitionBatch(
@@ -156,11 +160,10 @@ def sample_training_batches(
     distinct numpy call costs tens of microseconds, so per-call overhead, not data, dominates batches this small.
     The batches are views into one chunk of memory, the one `sample_training_chunk` returns.
     """
-    per_batch = batch_size + augmented
     chunk = sample_training_chunk(
         buffer, batches, batch_size, relabel_probability, augmentation_goals, augmented, reward_fn, rng
     )
-    return [chunk.rows(i * per_batch, (i + 1) * per_batch) for i in range(batches)]
+    return chunk.split(batch_size + augmented)
 
 
 def sample_training_chunk(
