@@ -380,6 +380,8 @@ def _coerce(hint: Any, raw: Any, name: str) -> Any:
         except ValueError:
             raise ConfigError(f"{name} = {raw!r}; allowed: {', '.join(m.value for m in hint)}") from None
     if hint is Path:
+        if not isinstance(raw, str | Path) or not str(raw):
+            raise ConfigError(f"{name} = {raw!r}; allowed: a path, as a non-empty string")
         return Path(raw)
     if hint is float and isinstance(raw, int) and not isinstance(raw, bool):
         return float(raw)

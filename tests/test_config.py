@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -68,6 +69,18 @@ def test_unknown_setting_is_refused_with_the_allowed_ones():
 def test_wrong_type_is_refused():
     with pytest.raises(ConfigError, match=r"seed = 'one'; allowed: a value of type int"):
         RunConfig.from_dict({"seed": "one"})
+
+
+@pytest.mark.parametrize("value", ["5", "true", "[]", '""', "{ a = 1 }"])
+def test_a_path_setting_that_is_not_a_path_string_is_refused_cleanly(tmp_path, value):
+    path = tmp_path / "run.toml"
+    path.write_text(f"run_dir = {value}\n")
+    with pytest.raises(ConfigError, match=r"^run_dir = .*; allowed: a path, as a non-empty string$"):
+        build_config(path, {})
+    result = CliRunner().invoke(app, ["train", "--serial", "--config", str(path)])
+    assert result.exit_code == 2 and result.exception is not None and isinstance(result.exception, SystemExit)
+    assert "error: run_dir = " in result.output and "Traceback" not in result.output
+    assert RunConfig.from_dict({"run_dir": "runs/x"}).run_dir == Path("runs/x")
 
 
 def test_round_trip_through_a_plain_dict():
