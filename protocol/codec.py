@@ -489,9 +489,14 @@ def _decode_array(value: Any, where: str, shape: Shape | None, limits: Limits) -
         raise InvalidArrayError(f"{where} has shape {dims!r}; allowed: a list of integers >= 0")
     if len(dims) > limits.max_array_dims:
         raise TooLargeError(f"{where} has {len(dims)} dimensions; allowed: at most {limits.max_array_dims}")
+    # Every dimension is bounded, not only their product: a product of 0 ([0, 2**63]) would pass an element cap and
+    # then make numpy's reshape raise its own error. Zeros count as 1 here, so no dimension can exceed the cap.
+    if math.prod(max(size, 1) for size in dims) > limits.max_array_elements:
+        raise TooLargeError(
+            f"{where} has shape {tuple(dims)}; allowed: at most {limits.max_array_elements} elements, counting "
+            "each dimension of size 0 as 1"
+        )
     elements = math.prod(dims)
-    if elements > limits.max_array_elements:
-        raise TooLargeError(f"{where} has {elements} elements; allowed: at most {limits.max_array_elements}")
     if not isinstance(data, bytes):
         raise InvalidArrayError(f"{where}.data must be msgpack bin, got {type(data).__name__}")
     if len(data) != elements * _FLOAT32_BYTES:

@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -398,6 +398,80 @@ def test_corrupted_valid_messages_raise_protocol_errors_only(kind: str) -> None:
             decode(bytes(corrupted))
 
     check()
+
+
+def array_paths(value: Any, path: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    """Where the array maps {dtype, shape, data} sit inside a decoded message (nested in weights and stats too)."""
+    if isinstance(value, dict) and set(value) == {"dtype", "shape", "data"}:
+        return [path]
+    if isinstance(value, dict):
+        return [found for key, item in value.items() for found in array_paths(item, (*path, key))]
+    return []
+
+
+ARRAY_KINDS = [kind for kind in KINDS if array_paths(msgpack.unpackb(VALID[kind][0]))]
+# Sizes that break naive checks: 0 (a product of 0 passes an element cap), numpy's intp limit and beyond, negatives.
+HOSTILE_SIZES = st.one_of(
+    st.integers(0, 9),
+    st.sampled_from([2**32, 2**40, 2**63 - 1, 2**63, 2**64 - 1, -1, -(2**63)]),
+)
+# The wire dtype and empty data half of the time, so the shape checks behind the dtype check are reached often.
+HOSTILE_DTYPES = st.one_of(
+    st.just("<f4"),
+    st.sampled_from([">f4", "<f8", "<f2", "|u1", "<i8", "O", "V4", "<U4", "", "f4"]),
+    st.integers(),
+    st.none(),
+    st.binary(max_size=4),
+)
+HOSTILE_SHAPES = st.one_of(
+    # A zero among other sizes, at any position: the shapes whose element product is 0.
+    st.tuples(st.lists(HOSTILE_SIZES, min_size=1, max_size=3), st.integers(0, 3)).map(
+        lambda drawn: [*drawn[0][: drawn[1]], 0, *drawn[0][drawn[1] :]]
+    ),
+    st.lists(HOSTILE_SIZES, max_size=10),
+    st.lists(st.one_of(st.floats(), st.booleans(), st.text(max_size=2), st.none()), min_size=1, max_size=3),
+    st.integers(),
+    st.none(),
+)
+
+
+@pytest.mark.parametrize("kind", ARRAY_KINDS)
+def test_hostile_array_shapes_and_dtypes_raise_protocol_errors(kind: str) -> None:
+    """Every array of every kind, replaced by any dtype, any shape (0 next to 2**63 included) and any data: the
+    decoder raises its typed error and nothing else, without allocating what the shape claims."""
+    payload, decode = VALID[kind]
+    message = msgpack.unpackb(payload)
+    paths = array_paths(message)
+
+    @settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(st.sampled_from(paths), HOSTILE_DTYPES, HOSTILE_SHAPES, st.one_of(st.just(b""), st.binary(max_size=64)))
+    def check(path: tuple[Any, ...], dtype: Any, shape: Any, data: bytes) -> None:
+        forged = msgpack.unpackb(payload)
+        parent = forged
+        for key in path[:-1]:
+            parent = parent[key]
+        original = parent[path[-1]]
+        assume((dtype, shape) != (original["dtype"], original["shape"]))
+        # msgpack cannot carry integers outside [-2**63, 2**64): those are refused by the packer, not the decoder.
+        assume(not isinstance(shape, list) or all(not isinstance(s, int) or -(2**63) <= s < 2**64 for s in shape))
+        assume(not isinstance(shape, int) or -(2**63) <= shape < 2**64)
+        assume(not isinstance(dtype, int) or -(2**63) <= dtype < 2**64)
+        parent[path[-1]] = {"dtype": dtype, "shape": shape, "data": data}
+        with pytest.raises(ProtocolError):
+            decode(msgpack.packb(forged, use_bin_type=True))
+
+    check()
+
+
+@pytest.mark.parametrize(
+    "shape", [[0, 2**63], [0, 2**64 - 1], [0, 2**40, 2**40], [2**64 - 1, 0], [0, 2**31, 2**31, 2**31]]
+)
+def test_an_empty_array_with_a_huge_dimension_is_too_large(shape: list[int]) -> None:
+    """The forged policy that once killed every actor: product 0 passed the element cap, then reshape raised."""
+    message = msgpack.unpackb(VALID["policy"][0])
+    message["actor_weights"]["net.0.weight"] = {"dtype": "<f4", "shape": shape, "data": b""}
+    with pytest.raises(TooLargeError, match="counting each dimension of size 0 as 1"):
+        decode_policy(msgpack.packb(message, use_bin_type=True), TASK, TEMPLATE)
 
 
 @pytest.mark.parametrize("kind", KINDS)
