@@ -137,6 +137,9 @@ class ScheduleConfig:
     broadcast_every_updates: int = 40
     """The learner publishes new weights every this many updates."""
     checkpoint_every_env_steps: int = 50_000
+    stall_after_seconds: float = 120.0
+    """No env step inserted for this long (and the run not done) is a stall: reported in status, progress and the
+    learner's log until episodes flow again."""
     stop_at_test_success: float | None = None
     """End the run early at the first epoch whose test success reaches this (None: run the whole budget)."""
 
@@ -266,6 +269,7 @@ class RunConfig:
         _positive_int("schedule.eval_episodes", sched.eval_episodes)
         _positive_int("schedule.broadcast_every_updates", sched.broadcast_every_updates)
         _positive_int("schedule.checkpoint_every_env_steps", sched.checkpoint_every_env_steps)
+        _positive("schedule.stall_after_seconds", sched.stall_after_seconds)
         if sched.stop_at_test_success is not None:
             _closed_interval("schedule.stop_at_test_success", sched.stop_at_test_success, 0.0, 1.0)
         if self.torch_threads is not None and (

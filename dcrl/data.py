@@ -26,6 +26,8 @@ class Episode:
     exploration: bool  # the task's goal was replaced by an exploration goal
     policy_version: int  # version of the weights that acted
     actor_id: int = 0
+    sequence: int = 0  # this actor's episode number (1, 2, ...): how the learner's credits tell a lost episode
+    policy_incarnation: int = 0  # the learner incarnation whose weights acted (see PolicySnapshot.incarnation)
 
     @property
     def length(self) -> int:
@@ -74,6 +76,14 @@ class PolicySnapshot:
     actor_weights: dict[str, np.ndarray]  # torch state_dict of the actor network, as float32 arrays
     observation_stats: NormalizerStats
     goal_stats: NormalizerStats
+    incarnation: int = 0
+    """Which start of the learner broadcast it (milliseconds since the Unix epoch at that start): a restarted learner
+    counts versions from its checkpoint, or from 1 without one, so (incarnation, version) is what increases."""
+
+    @property
+    def order(self) -> tuple[int, int]:
+        """Newer snapshots compare greater: a restarted learner's first snapshot supersedes the old one's last."""
+        return (self.incarnation, self.version)
 
 
 @dataclass(frozen=True)

@@ -72,16 +72,20 @@ class EpochTally:
     successes: int = 0
     explorations: int = 0
     policy_lag: int = 0
+    lag_episodes: int = 0  # episodes whose lag is known: acted on weights of the current learner incarnation
     updates: int = 0
     critic_loss: float = 0.0
     actor_loss: float = 0.0
     mean_q: float = 0.0
 
-    def add_episode(self, success: bool, exploration: bool, policy_lag: int) -> None:
+    def add_episode(self, success: bool, exploration: bool, policy_lag: int | None) -> None:
+        """`policy_lag` None: unknown (the weights came from an earlier learner incarnation: versions incomparable)."""
         self.episodes += 1
         self.successes += int(success)
         self.explorations += int(exploration)
-        self.policy_lag += policy_lag
+        if policy_lag is not None:
+            self.policy_lag += policy_lag
+            self.lag_episodes += 1
 
     def add_update(self, critic_loss: float, actor_loss: float, mean_q: float, updates: int = 1) -> None:
         """Add a block of `updates` updates whose losses and Q have these means (`Learner.update_many`'s result)."""
@@ -97,8 +101,10 @@ class EpochTally:
 
     @classmethod
     def from_state(cls, state: dict[str, float]) -> EpochTally:
+        # Checkpoints written before lag_episodes existed knew the lag of every episode.
+        state = {"lag_episodes": state["episodes"], **state}
         values = {f.name: state[f.name] for f in fields(cls) if f.name != "started"}
-        integers = {"episodes", "successes", "explorations", "policy_lag", "updates"}
+        integers = {"episodes", "successes", "explorations", "policy_lag", "lag_episodes", "updates"}
         typed: dict[str, Any] = {name: int(v) if name in integers else float(v) for name, v in values.items()}
         tally = cls(**typed)
         tally.started = time.perf_counter() - float(state["elapsed"])
@@ -106,7 +112,7 @@ class EpochTally:
 
     @property
     def mean_policy_lag(self) -> float:
-        return _mean(self.policy_lag, self.episodes)
+        return _mean(self.policy_lag, self.lag_episodes)
 
     def close(
         self, env_steps: int, episodes: int, updates: int, run_seconds: float, test_success: float, epsilon: float

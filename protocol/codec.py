@@ -64,15 +64,17 @@ _EPISODE_FIELDS = (
     "success",
     "exploration",
     "policy_version",
+    "policy_incarnation",
     "actor_id",
+    "sequence",
 )
-_POLICY_FIELDS = ("version", "actor_weights", "observation_stats", "goal_stats")
+_POLICY_FIELDS = ("version", "incarnation", "actor_weights", "observation_stats", "goal_stats")
 _CURRICULUM_FIELDS = ("version", "epsilon", "test_success", "exploration_goals", "augmentation_goals")
 _TEST_RESULT_FIELDS = ("env_steps", "success_rate", "episodes", "policy_version")
 _STATUS_FIELDS = ("service", "instance", "wall_time", "counters")
 _METRICS_FIELDS = ("service", "instance", "env_steps", "values")
 _STOP_FIELDS = ("reason",)
-_CREDITS_FIELDS = ("learner_instance", "inserted")
+_CREDITS_FIELDS = ("learner_incarnation", "received", "pending")
 
 Shape = tuple[int | None, ...]
 """An expected array shape; None marks a dimension whose size the decoder checks separately."""
@@ -93,7 +95,9 @@ def encode_episode(episode: Episode) -> bytes:
             "success": bool(episode.success),
             "exploration": bool(episode.exploration),
             "policy_version": int(episode.policy_version),
+            "policy_incarnation": int(episode.policy_incarnation),
             "actor_id": int(episode.actor_id),
+            "sequence": int(episode.sequence),
         },
     )
 
@@ -103,6 +107,7 @@ def encode_policy(snapshot: PolicySnapshot) -> bytes:
         MessageKind.POLICY,
         {
             "version": int(snapshot.version),
+            "incarnation": int(snapshot.incarnation),
             "actor_weights": {
                 name: _encode_array(array, f"policy.actor_weights[{name!r}]")
                 for name, array in snapshot.actor_weights.items()
@@ -170,8 +175,9 @@ def encode_credits(credits: Credits) -> bytes:
     return _pack(
         MessageKind.CREDITS,
         {
-            "learner_instance": credits.learner_instance,
-            "inserted": {str(actor_id): int(count) for actor_id, count in credits.inserted.items()},
+            "learner_incarnation": int(credits.learner_incarnation),
+            "received": {str(actor_id): int(sequence) for actor_id, sequence in credits.received.items()},
+            "pending": {str(actor_id): int(count) for actor_id, count in credits.pending.items()},
         },
     )
 
@@ -223,7 +229,9 @@ def decode_episode(payload: bytes, task: TaskSpec, limits: Limits = DEFAULT_LIMI
         success=_boolean(fields, "episode", "success"),
         exploration=_boolean(fields, "episode", "exploration"),
         policy_version=_integer(fields, "episode", "policy_version", minimum=0),
+        policy_incarnation=_integer(fields, "episode", "policy_incarnation", minimum=0),
         actor_id=_integer(fields, "episode", "actor_id", minimum=0),
+        sequence=_integer(fields, "episode", "sequence", minimum=0),
     )
 
 
@@ -234,6 +242,7 @@ def decode_policy(
     state_dict), so a weight of the wrong architecture never reaches a policy."""
     fields = _open(payload, MessageKind.POLICY, _POLICY_FIELDS, limits)
     version = _integer(fields, "policy", "version", minimum=0)
+    incarnation = _integer(fields, "policy", "incarnation", minimum=0)
     weights = _mapping(fields["actor_weights"], "policy.actor_weights", limits.max_weight_tensors)
     missing = sorted(set(template) - set(weights))
     unexpected = sorted(set(weights) - set(template))
@@ -254,6 +263,7 @@ def decode_policy(
         actor_weights[name] = array
     return PolicySnapshot(
         version=version,
+        incarnation=incarnation,
         actor_weights=actor_weights,
         observation_stats=_decode_stats(
             fields["observation_stats"], "policy.observation_stats", task.observation_dim, limits
@@ -319,13 +329,21 @@ def decode_stop(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Stop:
 
 def decode_credits(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> Credits:
     fields = _open(payload, MessageKind.CREDITS, _CREDITS_FIELDS, limits)
-    entries = _mapping(fields["inserted"], "credits.inserted", limits.max_counters)
-    inserted: dict[int, int] = {}
+    return Credits(
+        learner_incarnation=_integer(fields, "credits", "learner_incarnation", minimum=0),
+        received=_actor_counts(fields["received"], "credits.received", limits),
+        pending=_actor_counts(fields["pending"], "credits.pending", limits),
+    )
+
+
+def _actor_counts(value: Any, where: str, limits: Limits) -> dict[int, int]:
+    entries = _mapping(value, where, limits.max_actors)
+    counts: dict[int, int] = {}
     for actor in entries:
         if not (actor.isascii() and actor.isdigit() and len(actor) <= 18):
-            raise InvalidValueError(f"credits.inserted has the key {actor[:80]!r}; allowed: an actor id, 0 to 2^62")
-        inserted[int(actor)] = _integer(entries, "credits.inserted", actor, minimum=0)
-    return Credits(learner_instance=_name(fields, "credits", "learner_instance"), inserted=inserted)
+            raise InvalidValueError(f"{where} has the key {actor[:80]!r}; allowed: an actor id, 0 to 2^62")
+        counts[int(actor)] = _integer(entries, where, actor, minimum=0)
+    return counts
 
 
 # ------------------------------------------------------------------------------------------- decoding helpers
@@ -387,7 +405,7 @@ def _unpack(payload: bytes | bytearray | memoryview, kind: MessageKind, limits: 
             max_bin_len=limits.max_payload_bytes,
             max_str_len=4 * limits.max_text_chars,  # UTF-8 takes at most 4 bytes per character
             max_array_len=1024,  # only array shapes are lists; their length is checked precisely later
-            max_map_len=max(limits.max_weight_tensors, limits.max_counters, 16),
+            max_map_len=max(limits.max_weight_tensors, limits.max_counters, limits.max_actors, 16),
             max_ext_len=0,  # no extension types (timestamps included) belong to this contract
         )
     except (msgpack.UnpackException, ValueError, TypeError, OverflowError) as error:

@@ -7,7 +7,7 @@
 | dcrl/<run>/curriculum                      | curriculum      | curriculum           | actors, learner      |
 | dcrl/<run>/test_results                    | test_result     | learner (evaluation) | curriculum           |
 | dcrl/<run>/status/<service>/<instance>     | status          | every service        | launcher, monitors   |
-| dcrl/<run>/metrics/<service>/<instance>    | metrics         | every service        | launcher, loggers    |
+| dcrl/<run>/metrics/<service>/<instance>    | metrics         | learner (per epoch)  | launcher, loggers    |
 | dcrl/<run>/presence/<service>/<instance>   | liveliness token| every service        | liveliness listeners |
 | dcrl/<run>/latest/policy                   | policy (reply)  | learner's queryable  | late joiners' get    |
 | dcrl/<run>/latest/curriculum               | curriculum (rep)| curriculum's queryab.| late joiners' get    |

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """The one wire schema this code writes and accepts. Any change to any message's fields bumps it (README: versions)."""
 
 
@@ -53,6 +53,8 @@ class Limits:
     max_weight_tensors: int = 256
     max_counters: int = 256
     """Entries of a Status's counters or a Metrics message's values."""
+    max_actors: int = 4096
+    """Actors in one credits message (the actors the learner heard from recently)."""
     max_text_chars: int = 1024
     """Any one string: names, dtype, stop reason."""
 
@@ -87,14 +89,17 @@ class Metrics:
 
 @dataclass(frozen=True)
 class Credits:
-    """Flow control, learner -> actors: how many episodes of each actor the learner has inserted into its replay.
+    """Flow control, learner -> actors: per actor, the last episode received and how many wait to be inserted.
 
-    An actor keeps at most a window of episodes published but not yet inserted; when the learner falls behind the
-    samples-per-insert ratio it holds episodes back, the window fills and the actor pauses. Nothing is dropped.
+    An actor keeps at most a window of episodes in flight: published but not yet received, plus received but held
+    back by the learner's samples-per-insert limiter. When the learner falls behind, the held episodes fill the
+    window and the actor pauses. An episode that never arrives (dropped by a full inbox) is known as lost from the
+    sequence numbers or, when it was the last one, after a timeout, so it can never stall an actor for good.
     """
 
-    learner_instance: str  # a new instance (a restarted learner) starts every count from zero
-    inserted: dict[int, int]  # actor id -> episodes of that actor inserted so far
+    learner_incarnation: int  # a new one (a restarted learner) knows nothing of what the old one received
+    received: dict[int, int]  # actor id -> sequence number of the last episode of that actor received
+    pending: dict[int, int]  # actor id -> episodes of that actor received but not inserted yet
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ return; decoding, validation and all work happen on the service's own thread.
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import queue
@@ -21,7 +22,15 @@ from typing import Any, TypeVar
 import zenoh
 
 from dcrl.protocol import Keys, ProtocolError, Status, Stop, decode_stop, encode_status, encode_stop
-from dcrl.protocol.session import STATUS_QOS, STOP_QOS, PublisherQoS, SessionConfig, open_session
+from dcrl.protocol.session import (
+    STATUS_QOS,
+    STOP_QOS,
+    WIRE_ENCODING,
+    PublisherQoS,
+    SessionConfig,
+    declare_publisher,
+    open_session,
+)
 
 log = logging.getLogger("dcrl")
 
@@ -73,6 +82,63 @@ class Inbox:
         return self._queue.qsize()
 
 
+class KeyedInbox:
+    """One bounded queue per key, read in turn: a client flooding one key cannot crowd out the others.
+
+    The callback never blocks; a message that finds its key's queue full, or a new key when `max_keys` keys already
+    have messages waiting, is counted in `overflowed` and logged (rate-limited), never lost without a trace.
+    """
+
+    def __init__(self, name: str, capacity_per_key: int, max_keys: int) -> None:
+        self.name = name
+        self.capacity_per_key = capacity_per_key
+        self.max_keys = max_keys
+        self.overflowed = 0
+        self._ready = threading.Condition()
+        self._queues: dict[str, collections.deque[Received]] = {}  # only keys with messages waiting, in turn order
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        self.put(Received(str(sample.key_expr), sample.payload.to_bytes()))
+
+    def put(self, message: Received) -> None:
+        with self._ready:
+            waiting = self._queues.get(message.key)
+            if waiting is None and len(self._queues) < self.max_keys:
+                waiting = self._queues[message.key] = collections.deque()
+            accepted = waiting is not None and len(waiting) < self.capacity_per_key
+            if accepted:
+                waiting.append(message)  # type: ignore[union-attr]
+                self._ready.notify()
+            else:
+                self.overflowed += 1
+        if not accepted and (self.overflowed == 1 or self.overflowed % 1000 == 0):
+            log.error("%s inbox full on %s (%d messages overflowed so far)", self.name, message.key, self.overflowed)
+
+    def get_nowait(self) -> Received | None:
+        """The oldest message of the key whose turn it is; that key goes to the back of the turn order."""
+        with self._ready:
+            return self._take()
+
+    def get(self, timeout: float) -> Received | None:
+        with self._ready:
+            self._ready.wait_for(lambda: bool(self._queues), timeout)
+            return self._take()
+
+    def _take(self) -> Received | None:
+        if not self._queues:
+            return None
+        key = next(iter(self._queues))
+        waiting = self._queues.pop(key)
+        message = waiting.popleft()
+        if waiting:
+            self._queues[key] = waiting  # re-inserted last: the next key's turn comes first
+        return message
+
+    def __len__(self) -> int:
+        with self._ready:
+            return sum(len(waiting) for waiting in self._queues.values())
+
+
 class LatestSlot:
     """Keeps only the newest payload of a key: weights and curriculum states supersede each other."""
 
@@ -118,16 +184,6 @@ class Rejections:
         if self.by_reason[reason] <= 5 or self.by_reason[reason] % 100 == 0:
             log.warning("%s rejected a message on %s (%s, %d so far): %s", self.service, key, reason,
                         self.by_reason[reason], detail)  # fmt: skip
-
-
-def publisher(session: zenoh.Session, key: str, qos: PublisherQoS) -> zenoh.Publisher:
-    return session.declare_publisher(
-        key,
-        congestion_control=qos.congestion_control,
-        priority=qos.priority,
-        reliability=qos.reliability,
-        express=qos.express,
-    )
 
 
 class ServiceRuntime:
@@ -181,7 +237,7 @@ class ServiceRuntime:
 
     def declare_publisher(self, key: str, qos: PublisherQoS) -> zenoh.Publisher:
         assert self.session is not None
-        pub = publisher(self.session, key, qos)
+        pub = declare_publisher(self.session, key, qos)
         self._entities.append(pub)
         return pub
 
@@ -229,6 +285,7 @@ class ServiceRuntime:
         self.session.put(
             self.keys.stop,
             encode_stop(Stop(reason)),
+            encoding=zenoh.Encoding(WIRE_ENCODING),
             congestion_control=STOP_QOS.congestion_control,
             priority=STOP_QOS.priority,
             express=STOP_QOS.express,

@@ -165,8 +165,9 @@ metrics_messages = st.builds(Metrics, service=names, instance=names, env_steps=V
 stops = st.builds(Stop, reason=st.text(max_size=200))
 credit_messages = st.builds(
     Credits,
-    learner_instance=st.from_regex(NAME_PATTERN, fullmatch=True),
-    inserted=st.dictionaries(st.integers(0, 2**40), st.integers(0, 2**40), max_size=20),
+    learner_incarnation=VERSIONS,
+    received=st.dictionaries(st.integers(0, 2**40), st.integers(0, 2**40), max_size=20),
+    pending=st.dictionaries(st.integers(0, 2**40), st.integers(0, 2**40), max_size=20),
 )
 
 
@@ -242,13 +243,18 @@ def test_credits_round_trip(credits: Credits) -> None:
 
 
 def test_credits_refuse_bad_actor_ids_and_counts() -> None:
-    good = encode_credits(Credits("learner-1", {0: 3}))
-    with pytest.raises(InvalidValueError, match="actor id"):
-        decode_credits(changed(good, inserted={"-1": 2}))
+    good = encode_credits(Credits(1_797_000_000_000, {0: 3}, {0: 1}))
+    for field in ("received", "pending"):
+        with pytest.raises(InvalidValueError, match="actor id"):
+            decode_credits(changed(good, **{field: {"-1": 2}}))
+        with pytest.raises(OutOfRangeError):
+            decode_credits(changed(good, **{field: {"0": -2}}))
+        with pytest.raises(MalformedMessageError):
+            decode_credits(changed(good, **{field: {"0": 1.5}}))
+    with pytest.raises(TooLargeError, match="4096"):
+        decode_credits(changed(good, received={str(i): 1 for i in range(4097)}))
     with pytest.raises(OutOfRangeError):
-        decode_credits(changed(good, inserted={"0": -2}))
-    with pytest.raises(MalformedMessageError):
-        decode_credits(changed(good, inserted={"0": 1.5}))
+        decode_credits(changed(good, learner_incarnation=-1))
 
 
 def fetch_episode(steps: int = 50) -> Episode:
@@ -349,7 +355,7 @@ VALID: dict[str, tuple[bytes, Callable[[bytes], Any]]] = {
     "status": (encode_status(Status("actor", "0", 1.7e9, {"env_steps": 100.0, "rejected": 0.0})), decode_status),
     "metrics": (encode_metrics(Metrics("learner", "0", 500, {"loss/critic": 0.1})), decode_metrics),
     "stop": (encode_stop(Stop("total_env_steps reached")), decode_stop),
-    "credits": (encode_credits(Credits("learner-1", {0: 4, 1: 3})), decode_credits),
+    "credits": (encode_credits(Credits(1_797_000_000_000, {0: 4, 1: 3}, {1: 1})), decode_credits),
 }
 KINDS = sorted(VALID)
 
@@ -485,7 +491,7 @@ def test_truncated_messages_are_malformed(kind: str) -> None:
 @pytest.mark.parametrize("kind", KINDS)
 def test_wrong_schema_version(kind: str) -> None:
     payload, decode = VALID[kind]
-    with pytest.raises(UnsupportedVersionError, match="speaks only version 1"):
+    with pytest.raises(UnsupportedVersionError, match=f"speaks only version {SCHEMA_VERSION}"):
         decode(changed(payload, schema_version=SCHEMA_VERSION + 1))
     with pytest.raises(UnsupportedVersionError):
         decode(changed(payload, schema_version=0))

@@ -8,6 +8,7 @@ so its episodes are never dropped.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing
 import os
@@ -24,6 +25,7 @@ from dcrl.data import CurriculumState
 from dcrl.envs import make_env
 from dcrl.protocol import (
     EPISODE_QOS,
+    Credits,
     Keys,
     WeightTemplate,
     decode_credits,
@@ -48,6 +50,8 @@ log = logging.getLogger("dcrl.actor")
 
 CREDIT_WINDOW = 2
 """Episodes published but not yet inserted by the learner before this actor pauses (protocol README, `credits`)."""
+LOST_AFTER_SECONDS = 10.0
+"""An episode the learner has not received this long after it was sent (while its credits keep coming) is lost."""
 
 
 def actor_weight_template(config: RunConfig) -> WeightTemplate:
@@ -60,30 +64,58 @@ def actor_weight_template(config: RunConfig) -> WeightTemplate:
 
 
 class CreditWindow:
-    """How many of this actor's episodes the learner has not inserted yet, from the learner's `credits` messages."""
+    """This actor's episodes in flight to the learner, from the learner's `credits` messages.
 
-    def __init__(self, actor_id: int, window: int) -> None:
+    In flight: published but not yet received by the learner, plus received but held back by its samples-per-insert
+    limiter (`pending`). Sequence numbers make a lost episode visible: once the learner has received episode n,
+    every earlier one it has not received is lost, not in flight. An episode that is the last one sent and never
+    arrives is written off when a credits message sent `lost_after` seconds after it still lacks it, so a lost
+    episode never stalls the actor for good (and a learner that is busy evaluating sends no credits meanwhile).
+    """
+
+    def __init__(self, actor_id: int, window: int, lost_after: float) -> None:
         self.actor_id = actor_id
         self.window = window
-        self.published = 0
-        self._learner: str | None = None
-        self._baseline = 0  # episodes published before the current learner instance began counting
-        self._inserted = 0
+        self.lost_after = lost_after
+        self.sequence = 0  # of the last episode published; the first is 1
+        self.lost = 0  # episodes written off: never received by the learner
+        self._published_at: dict[int, float] = {}  # sequence -> time, of episodes not known to be received
+        self._incarnation: int | None = None
+        self._received = 0  # highest sequence the current learner incarnation has received (or written off)
+        self._pending = 0
 
-    def record_published(self) -> None:
-        self.published += 1
+    def next_sequence(self) -> int:
+        return self.sequence + 1
 
-    def update(self, learner_instance: str, inserted: dict[int, int]) -> None:
-        count = inserted.get(self.actor_id, 0)
-        if learner_instance != self._learner:
-            # A new (or restarted) learner counts from zero: what it has not seen of ours is not in flight to it.
-            self._learner = learner_instance
-            self._baseline = self.published - count
-        self._inserted = count
+    def record_published(self, now: float) -> None:
+        self.sequence += 1
+        self._published_at[self.sequence] = now
+
+    def update(self, credits: Credits, now: float) -> None:
+        if credits.learner_incarnation != self._incarnation:
+            # A new (or restarted) learner: what it has not received of ours is not in flight to it.
+            self._incarnation = credits.learner_incarnation
+            self._received, self._pending = self.sequence, 0
+            self._published_at.clear()
+        received = credits.received.get(self.actor_id)
+        # A sequence above ours is from an earlier run of this actor id: the learner restarts its count at ours.
+        if received is not None and received <= self.sequence:
+            self._received = max(self._received, received)
+            self._pending = credits.pending.get(self.actor_id, 0)
+        for sequence in [s for s in self._published_at if s <= self._received]:
+            del self._published_at[sequence]
+        overdue = [s for s, sent in self._published_at.items() if now - sent > self.lost_after]
+        if overdue:
+            log.warning("actor %d: %d episodes never reached the learner in %.0f s; writing them off",
+                        self.actor_id, len(overdue), self.lost_after)  # fmt: skip
+            self.lost += len(overdue)
+            self._received = max(overdue)
+            for sequence in [s for s in self._published_at if s <= self._received]:
+                del self._published_at[sequence]
 
     @property
     def in_flight(self) -> int:
-        return self.published - self._baseline - self._inserted
+        return self.sequence - self._received + self._pending
 
     @property
     def open(self) -> bool:
@@ -113,8 +145,9 @@ class ActorService:
         self.weights = LatestSlot()
         self.curriculum_updates = LatestSlot()
         self.credit_updates = LatestSlot()
-        self.credits = CreditWindow(actor_id, CREDIT_WINDOW)
+        self.credits = CreditWindow(actor_id, CREDIT_WINDOW, LOST_AFTER_SECONDS)
         self.policy: Policy | None = None
+        self.policy_order: tuple[int, int] = (-1, -1)  # (incarnation, version) of the policy in use
         self.curriculum: CurriculumState | None = None
         self.counters = ActorCounters()
 
@@ -138,8 +171,10 @@ class ActorService:
         message = self.weights.take()
         if message is not None:
             snapshot = rejections.decode(lambda payload: decode_policy(payload, self.task, self.template), message)
-            if snapshot is not None and (self.policy is None or snapshot.version >= self.policy.version):
+            # (incarnation, version) orders snapshots: a restarted learner's weights supersede the old learner's.
+            if snapshot is not None and snapshot.order >= self.policy_order:
                 self.policy = Policy.from_snapshot(snapshot, self.task, self.config.ddpg)
+                self.policy_order = snapshot.order
         message = self.curriculum_updates.take()
         if message is not None:
             state = rejections.decode(lambda payload: decode_curriculum(payload, self.task), message)
@@ -149,7 +184,7 @@ class ActorService:
         if message is not None:
             credits = rejections.decode(decode_credits, message)
             if credits is not None:
-                self.credits.update(credits.learner_instance, credits.inserted)
+                self.credits.update(credits, time.monotonic())
 
     def wait_for_policy(self) -> bool:
         next_query = 0.0
@@ -183,8 +218,11 @@ class ActorService:
             reset_seed=self.reset_seed,
         )
         self.reset_seed = None
+        episode = dataclasses.replace(
+            episode, sequence=self.credits.next_sequence(), policy_incarnation=self.policy_order[0]
+        )
         self.publisher.put(encode_episode(episode))
-        self.credits.record_published()
+        self.credits.record_published(time.monotonic())
         self.counters.episodes += 1
         self.counters.env_steps += episode.length
         self.counters.successes += int(episode.success)
@@ -198,6 +236,8 @@ class ActorService:
             "curriculum_version": float(self.curriculum.version if self.curriculum else -1),
             "epsilon": self.curriculum.epsilon if self.curriculum else 0.0,
             "in_flight": float(self.credits.in_flight),
+            "episodes_lost": float(self.credits.lost),
+            "learner_incarnation": float(self.policy_order[0]),
             "waited_seconds": self.counters.waited_seconds,
         }
 

@@ -8,7 +8,6 @@ policy after every epoch of env steps, and writes the run folder (metrics, Tenso
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import logging
 import time
@@ -18,14 +17,13 @@ import torch
 
 from dcrl.checkpoint import save_atomically
 from dcrl.config import RunConfig
-from dcrl.data import CurriculumState, Episode, PolicySnapshot, TestResult
+from dcrl.data import CurriculumState, PolicySnapshot, TestResult
 from dcrl.envs import make_env, make_reward_function
 from dcrl.protocol import (
     CURRICULUM_QOS,
     METRICS_QOS,
     POLICY_QOS,
     TEST_RESULT_QOS,
-    Credits,
     Keys,
     Metrics,
     ProtocolError,
@@ -40,9 +38,10 @@ from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, EpochTally, RunFolder, n
 from dcrl.seeding import evaluation_env_seed, evaluation_rng
 from dcrl.services.actor.policy import Policy
 from dcrl.services.actor.rollout import evaluate
-from dcrl.services.runtime import Inbox, LatestSlot, Received, ServiceRuntime
+from dcrl.services.runtime import KeyedInbox, LatestSlot, Received, ServiceRuntime
 
 from .learner import Learner
+from .ledger import MAX_ACTORS, EpisodeLedger
 from .rate_limiter import run_rate_limiter
 
 log = logging.getLogger("dcrl.learner")
@@ -59,10 +58,13 @@ class LearnerService:
         self.task = config.task
         self.learner = Learner(config, make_reward_function(self.task.env_id))
         self.limiter = run_rate_limiter(config)
-        self.episodes = Inbox("learner episodes", capacity=4096)
+        # One queue per actor key, read in turn, and one ledger queue per actor: a flood on one key drops only
+        # that key's messages, and the sequence numbers in the credits let the actors recover from the loss.
+        self.episodes = KeyedInbox("learner episodes", capacity_per_key=64, max_keys=MAX_ACTORS)
+        self.ledger = EpisodeLedger()
         self.curriculum_updates = LatestSlot()
-        self.pending: collections.deque[Episode] = collections.deque()
-        self.inserted: dict[int, int] = collections.defaultdict(int)
+        # This start of the learner: its snapshots supersede any earlier start's, whatever their versions.
+        self.incarnation = time.time_ns() // 1_000_000
         self.env_steps = 0
         self.episodes_inserted = 0
         self.curriculum: CurriculumState | None = None
@@ -76,6 +78,8 @@ class LearnerService:
         self._saved_at: tuple[int, int, int] | None = None
         self.started = time.perf_counter()
         self._credits_sent = 0.0
+        self.last_insert = time.monotonic()
+        self._stall_warned = 0.0
 
     # --- wiring ----------------------------------------------------------------------------------------------------
 
@@ -94,6 +98,7 @@ class LearnerService:
         self.broadcast(self.learner.snapshot())
 
     def broadcast(self, snapshot: PolicySnapshot) -> None:
+        snapshot = dataclasses.replace(snapshot, incarnation=self.incarnation)
         self.snapshot = snapshot
         self.snapshot_payload = encode_policy(snapshot)
         self.policy_publisher.put(self.snapshot_payload)
@@ -126,20 +131,26 @@ class LearnerService:
             detail = f"claims actor {episode.actor_id} and {episode.length} steps; the replay takes whole episodes"
             self.runtime.rejections.reject(message.key, "EpisodeMismatch", detail)
             return
-        self.pending.append(episode)
+        self.ledger.receive(episode, time.monotonic())
 
     def insert_allowed(self) -> bool:
         """Insert pending episodes while the limiter allows; True if any was inserted."""
         inserted_any = False
         # An epoch's evaluation sees exactly its env steps: later episodes wait until it is done.
-        while self.pending and self.env_steps < self.next_eval and self.limiter.can_insert(self.task.max_episode_steps):
-            episode = self.pending.popleft()
+        while (
+            self.ledger.peek() is not None
+            and self.env_steps < self.next_eval
+            and self.limiter.can_insert(self.task.max_episode_steps)
+        ):
+            episode = self.ledger.pop()
             self.learner.add_episode(episode)
             self.limiter.insert(episode.length)
-            self.inserted[episode.actor_id] += 1
-            self.tally.add_episode(episode.success, episode.exploration, self.snapshot.version - episode.policy_version)
+            same_learner = episode.policy_incarnation == self.incarnation
+            lag = self.snapshot.version - episode.policy_version if same_learner else None
+            self.tally.add_episode(episode.success, episode.exploration, lag)
             self.env_steps += episode.length
             self.episodes_inserted += 1
+            self.last_insert = time.monotonic()
             inserted_any = True
         if inserted_any or time.monotonic() - self._credits_sent > 1.0:
             self.send_credits()
@@ -147,7 +158,7 @@ class LearnerService:
 
     def send_credits(self) -> None:
         self._credits_sent = time.monotonic()
-        self.credits_publisher.put(encode_credits(Credits(self.runtime.instance, dict(self.inserted))))
+        self.credits_publisher.put(encode_credits(self.ledger.credits(self.incarnation, self._credits_sent)))
 
     def train_allowed(self, max_updates: int) -> int:
         """Up to max_updates of the updates the inserted transitions are owed; returns how many were done.
@@ -212,10 +223,34 @@ class LearnerService:
             "policy_lag": self.tally.mean_policy_lag,
             "test_success": self.test_success,
             "epsilon": self.curriculum.epsilon if self.curriculum is not None else 0.0,
-            "pending_episodes": float(len(self.pending) + len(self.episodes)),
-            "overflowed": float(self.episodes.overflowed),
+            "pending_episodes": float(self.ledger.pending_count() + len(self.episodes)),
+            "overflowed": float(self.episodes.overflowed + self.ledger.overflowed),
+            "episodes_lost": float(self.ledger.lost),
+            "stalled_seconds": self.stalled_seconds(),
+            "incarnation": float(self.incarnation),
             "total_env_steps": float(self.config.schedule.total_env_steps),
         }
+
+    def stalled_seconds(self) -> float:
+        """Seconds without an inserted env step, once that exceeds `stall_after_seconds` (else 0: not stalled).
+
+        Waiting on the actors is normal for a moment; for minutes it means they are gone or their episodes are lost.
+        While an evaluation or the limiter holds the episodes back, the learner is busy, not stalled.
+        """
+        idle = time.monotonic() - self.last_insert
+        waiting_for_actors = self.ledger.peek() is None
+        return idle if waiting_for_actors and idle > self.config.schedule.stall_after_seconds else 0.0
+
+    def warn_if_stalled(self) -> None:
+        stalled = self.stalled_seconds()
+        if stalled and time.monotonic() - self._stall_warned > 30.0:
+            self._stall_warned = time.monotonic()
+            log.error(
+                "STALLED: no episode inserted for %.0f s at %d of %d env steps (episodes lost so far: %d, "
+                "overflowed: %d); are the actors running and on this run's network?",
+                stalled, self.env_steps, self.config.schedule.total_env_steps, self.ledger.lost,
+                self.episodes.overflowed + self.ledger.overflowed,
+            )  # fmt: skip
 
     # --- the loop --------------------------------------------------------------------------------------------------
 
@@ -245,6 +280,7 @@ class LearnerService:
             if self.run_folder is not None and self.env_steps >= self.next_checkpoint:
                 self.next_checkpoint += schedule.checkpoint_every_env_steps
                 self.learner.save(self.run_folder.checkpoint_path(self.env_steps), include_replay=False)
+            self.warn_if_stalled()
             self.runtime.publish_status(self.status())
         if self.done():
             self.broadcast(self.learner.snapshot())
@@ -278,6 +314,7 @@ class LearnerService:
             "eval_env_rng": self.eval_env.unwrapped.np_random.bit_generator.state,  # type: ignore[attr-defined]
             "eval_rng": self.eval_rng.bit_generator.state,
             "wall_seconds": time.perf_counter() - self.started,
+            "incarnation": self.incarnation,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -295,6 +332,8 @@ class LearnerService:
         self.eval_env.unwrapped.np_random.bit_generator.state = state["eval_env_rng"]  # type: ignore[attr-defined]
         self.eval_rng.bit_generator.state = state["eval_rng"]
         self.started = time.perf_counter() - float(state["wall_seconds"])
+        # Later than the checkpoint's even if this machine's clock is behind the one that wrote it.
+        self.incarnation = max(self.incarnation, int(state.get("incarnation", 0)) + 1)
         self._saved_at = (self.env_steps, self.learner.updates, self.last_eval_steps)
 
     def close(self) -> None:
