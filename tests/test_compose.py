@@ -1,15 +1,23 @@
-"""compose.yaml cannot run here (no docker engine): parse it and check every command against the real CLI."""
+"""compose.yaml cannot run here (no docker engine): parse it and check every command against the real CLI, and the
+secured setup against the files `dcrl secure init` writes."""
 
+import json
+import shlex
 from importlib.metadata import version
 from pathlib import Path
 
 import pytest
 import typer
 import yaml
+from typer.testing import CliRunner
 
 from dcrl.cli import app
+from dcrl.security import ROUTER, Files
 
 COMPOSE = Path(__file__).resolve().parent.parent / "compose.yaml"
+ROLES = {"curriculum": "curriculum", "learner": "learner", "actor": "actor"}
+"""compose service -> its role in the secured run."""
+MOUNT = "/run/secrets"  # where compose mounts a service's secrets
 
 
 @pytest.fixture(scope="module")
@@ -17,24 +25,88 @@ def compose():
     return yaml.safe_load(COMPOSE.read_text())
 
 
+def flag(command, name):
+    return command[command.index(name) + 1]
+
+
+def mounted(service) -> dict[str, str]:
+    """target file name -> source secret name, of a compose service."""
+    return {entry["target"]: entry["source"] for entry in service.get("secrets", [])}
+
+
+@pytest.fixture(scope="module")
+def secrets(tmp_path_factory):
+    """The folder the `dcrl secure init` line in compose.yaml's comment writes (into a temporary folder)."""
+    lines = [
+        line.lstrip("# ").strip() for line in COMPOSE.read_text().splitlines() if line.startswith("#   dcrl secure")
+    ]
+    assert len(lines) == 1, lines
+    arguments = shlex.split(lines[0])
+    assert arguments[:3] == ["dcrl", "secure", "init"] and arguments[3] == "secrets"
+    folder = tmp_path_factory.mktemp("compose") / "secrets"
+    result = CliRunner().invoke(app, ["secure", "init", str(folder), *arguments[4:]])
+    assert result.exit_code == 0, result.output
+    return folder
+
+
 def test_router_image_is_pinned_to_the_installed_zenoh(compose):
     assert compose["services"]["zenohd"]["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
 
 
-def test_every_dcrl_service_connects_to_the_router(compose):
+def test_every_dcrl_service_uses_its_own_secured_config(compose):
     services = compose["services"]
-    assert set(services) == {"zenohd", "curriculum", "learner", "actor"}
-    router_port = services["zenohd"]["command"][services["zenohd"]["command"].index("--listen") + 1].rsplit(":", 1)[1]
-    for name in ("curriculum", "learner", "actor"):
+    assert set(services) == {"zenohd", *ROLES}
+    for name, role in ROLES.items():
         command = services[name]["command"]
-        assert command[command.index("--connect") + 1] == f"tcp/zenohd:{router_port}"
-        assert command[command.index("--mode") + 1] == "client"
+        assert flag(command, "--zenoh-config") == f"{MOUNT}/{role}.json5"
+        # The config sets client mode and the router's TLS endpoint: no flag may override them with plain TCP.
+        assert "--connect" not in command and "--mode" not in command and "--listen" not in command
         assert "zenohd" in services[name]["depends_on"]
+
+
+def test_the_router_runs_the_secured_config_with_rest_off(compose):
+    command = compose["services"]["zenohd"]["command"]
+    assert flag(command, "-c") == f"{MOUNT}/{ROUTER}.json5"
+    assert flag(command, "--rest-http-port") == "none"
+    assert "--listen" not in command  # the config's TLS listener only
+
+
+def test_each_container_gets_only_its_own_secrets(compose):
+    files = Files(Path("."))
+    definitions = compose["secrets"]
+    for name, role in [("zenohd", ROUTER), *ROLES.items()]:
+        targets = mounted(compose["services"][name])
+        assert set(targets) == {path.name for path in files.needed_by(role)}, name
+        for target, source in targets.items():
+            assert definitions[source]["file"] == f"./secrets/{target}"
+    every = {entry["file"] for entry in definitions.values()}
+    assert "./secrets/ca.key" not in every  # the CA's key never goes into a container
+
+
+def test_the_documented_init_writes_what_compose_mounts(compose, secrets):
+    for definition in compose["secrets"].values():
+        assert (secrets / Path(definition["file"]).name).is_file(), definition
+    router = json.loads((secrets / "router.json5").read_text())
+    assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert compose["services"]["zenohd"]["ports"] == ["7447:7447"]
+    run = {flag(compose["services"][name]["command"], "--run") for name in ROLES}
+    assert len(run) == 1
+    assert router["access_control"]["subjects"][0]["cert_common_names"][0].startswith(f"dcrl/{run.pop()}/")
+    for name, role in [("zenohd", ROUTER), *ROLES.items()]:
+        config = json.loads((secrets / f"{role}.json5").read_text())
+        if role != ROUTER:
+            assert config["connect"]["endpoints"] == ["tls/zenohd:7447"]
+        tls = config["transport"]["link"]["tls"]
+        paths = [value for key, value in tls.items() if key.endswith(("_certificate", "_private_key"))]
+        paths += [config["transport"]["auth"]["usrpwd"].get("dictionary_file")] if role == ROUTER else []
+        targets = mounted(compose["services"][name])
+        for path in paths:  # every file a config names is mounted into that service's container
+            assert Path(path).parent == Path(MOUNT) and Path(path).name in targets, (name, path)
 
 
 def test_every_command_is_a_valid_dcrl_invocation(compose):
     group = typer.main.get_command(app)
-    for name in ("curriculum", "learner", "actor"):
+    for name in ROLES:
         arguments = compose["services"][name]["command"]
         with group.make_context("dcrl", list(arguments), resilient_parsing=False) as context:
             command_name, command, rest = group.resolve_command(context, list(arguments))
@@ -53,9 +125,6 @@ def test_a_bad_command_would_be_caught():
 
 
 def test_services_agree_on_task_seed_and_run(compose):
-    def flag(command, name):
-        return command[command.index(name) + 1]
-
-    commands = [compose["services"][name]["command"] for name in ("curriculum", "learner", "actor")]
+    commands = [compose["services"][name]["command"] for name in ROLES]
     for name in ("--env", "--seed", "--run"):
         assert len({flag(command, name) for command in commands}) == 1
