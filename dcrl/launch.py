@@ -2,8 +2,9 @@
 
 The launcher writes the resolved config into the run folder, starts each service as a `dcrl` subprocess with that
 config and a loopback rendezvous port of its own (so two runs on one machine never share a network), shows live
-progress from the services' status messages, and stops everything when the learner reports the step budget reached,
-on Ctrl-C, or when a service dies. No process is left behind: stragglers get SIGTERM, then SIGKILL.
+progress from the services' status messages, and stops everything when the learner reports the step budget reached
+or on Ctrl-C. A service that crashes is restarted by the supervisor (dcrl/supervisor.py) with backoff, from its
+checkpoint; one that keeps crashing ends the run. No process is left behind: stragglers get SIGTERM, then SIGKILL.
 """
 
 from __future__ import annotations
@@ -14,10 +15,10 @@ import os
 import re
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir
 from dcrl.services.runtime import PARENT_PID_VARIABLE, Inbox, ServiceRuntime
+from dcrl.supervisor import RestartPolicy, Supervisor, command_starter
 
 log = logging.getLogger("dcrl.launch")
 
@@ -52,6 +54,8 @@ class Progress:
     last_steps: float = 0.0
     last_episodes: float = 0.0
     last_updates: float = 0.0
+    own_rejections: int = 0  # messages the launcher itself refused (status it could not decode)
+    restarts: int = 0
 
     def add(self, status: Status) -> None:
         self.statuses[(status.service, status.instance)] = status
@@ -76,26 +80,30 @@ class Progress:
         rates = (episodes - self.last_episodes) / elapsed, (updates - self.last_updates) / elapsed
         self.last_line, self.last_steps, self.last_episodes, self.last_updates = now, steps, episodes, updates
         total = self.counter("learner", "total_env_steps")
+        rejected = self.own_rejections + int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
+        lost = int(self.counter("learner", "episodes_lost") + self.counter("actor", "episodes_lost"))
+        stalled = self.counter("learner", "stalled_seconds")
         return (
             f"steps {int(steps):>9,d}/{int(total):,d}  episodes/s {rates[0]:6.1f}  updates/s {rates[1]:6.1f}  "
             f"test success {self.counter('learner', 'test_success'):4.2f}  "
             f"epsilon {self.counter('curriculum', 'epsilon'):5.3f}  "
             f"policy lag {self.counter('learner', 'policy_lag'):4.1f}  actors {len(self.of('actor'))}  "
-            f"rejected {int(sum(s.counters.get('rejected', 0.0) for s in self.statuses.values()))}  "
-            f"[{now - self.started:7.1f} s]"
+            f"rejected {rejected}  lost {lost}  restarts {self.restarts}  [{now - self.started:7.1f} s]"
+            + (f"  STALLED {stalled:.0f} s: no episode inserted" if stalled else "")
         )
 
 
 class LocalRun:
-    """The processes of one embedded run and how to stop them."""
+    """The services of one embedded run, under the supervisor: a crashed service is restarted with backoff, the
+    learner and the curriculum from their latest checkpoints, the actor group with fresh actor ids."""
 
-    def __init__(self, config: RunConfig, path: Path, log_level: str = "info") -> None:
+    def __init__(self, config: RunConfig, path: Path, log_level: str = "info", restart: bool = True) -> None:
         self.config = config
         self.path = path
         self.run = run_name_for(path)
         self.port = free_loopback_port()
         self.log_level = log_level
-        self.processes: dict[str, subprocess.Popen] = {}
+        self.supervisor = Supervisor(RestartPolicy(enabled=restart))
 
     def service_command(self, service: str, *extra: str) -> list[str]:
         return [
@@ -114,6 +122,28 @@ class LocalRun:
             *extra,
         ]
 
+    def checkpoint(self, name: str) -> Path:
+        return self.path / "checkpoints" / name
+
+    def learner_command(self) -> list[str]:
+        # The learner checkpoints as it starts, so a restarted learner always has a checkpoint to continue from.
+        resumes = self.checkpoint(LEARNER_CHECKPOINT).is_file()
+        return self.service_command("learner", "--run-dir", str(self.path), *(("--resume",) if resumes else ()))
+
+    def curriculum_command(self) -> list[str]:
+        # Before its first epoch a curriculum has no checkpoint: it starts again from empty buffers.
+        resumes = self.checkpoint(CURRICULUM_CHECKPOINT).is_file()
+        return self.service_command("curriculum", "--run-dir", str(self.path), *(("--resume",) if resumes else ()))
+
+    def actors_command(self) -> list[str]:
+        # Each start of the actors takes fresh actor ids, and with them fresh seed streams: a resumed or restarted
+        # group does not replay the goals and noise of the episodes it played before.
+        launches_file = self.checkpoint("launches")
+        launches = int(launches_file.read_text()) if launches_file.is_file() else 0
+        launches_file.write_text(f"{launches + 1}\n")
+        first_actor = str(launches * self.config.actor.n_actors)
+        return self.service_command("actor", "--n", str(self.config.actor.n_actors), "--first-id", first_actor)
+
     def start(self, resume: bool = False) -> None:
         """Start every service; with `resume` the learner and the curriculum continue from their checkpoints."""
         self.path.mkdir(parents=True, exist_ok=True)
@@ -121,51 +151,24 @@ class LocalRun:
         environment = {**os.environ, PARENT_PID_VARIABLE: str(os.getpid())}
         logs = self.path / "logs"
         logs.mkdir(exist_ok=True)
-        again = ("--resume",) if resume else ()
-        # Each launch of a run takes fresh actor ids, and with them fresh seed streams: a resumed run does not
-        # replay the first episodes' goals and noise of the run it continues.
-        launches_file = self.path / "checkpoints" / "launches"
-        launches = int(launches_file.read_text()) if resume and launches_file.is_file() else 0
-        launches_file.parent.mkdir(parents=True, exist_ok=True)
-        launches_file.write_text(f"{launches + 1}\n")
-        first_actor = str(launches * self.config.actor.n_actors)
-        commands = {
-            "curriculum": self.service_command("curriculum", "--run-dir", str(self.path), *again),
-            "learner": self.service_command("learner", "--run-dir", str(self.path), *again),
-            "actors": self.service_command("actor", "--n", str(self.config.actor.n_actors), "--first-id", first_actor),
+        self.checkpoint("launches").parent.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            self.checkpoint("launches").unlink(missing_ok=True)
+        # A new run's folder holds no checkpoint (check_new_run_folder), so each service resumes exactly when it has
+        # one: on `--resume`, and on every restart after a crash.
+        commands: dict[str, Callable[[int], list[str]]] = {
+            "curriculum": lambda restarts: self.curriculum_command(),
+            "learner": lambda restarts: self.learner_command(),
+            "actors": lambda restarts: self.actors_command(),
         }
         for name, command in commands.items():
-            # Appended: a resumed run keeps the logs of the run it continues (a crash's among them).
-            output = (logs / f"{name}.log").open("a")
-            output.write(f"--- {'resumed' if resume else 'started'} {time.strftime('%Y-%m-%d %H:%M:%S')} ---\n")
-            output.flush()
-            # A session of its own: a Ctrl-C in the terminal reaches the launcher only, which stops the services
-            # in order instead of every process dying at once.
-            self.processes[name] = subprocess.Popen(
-                command, stdout=output, stderr=subprocess.STDOUT, env=environment, start_new_session=True
-            )
-
-    def exited(self) -> dict[str, int]:
-        return {name: code for name, process in self.processes.items() if (code := process.poll()) is not None}
+            first_start = "resumed" if resume else "started"
+            self.supervisor.add(name, command_starter(command, environment, logs / f"{name}.log", first_start))
+        self.supervisor.start_all()
 
     def stop(self, timeout: float = 15.0) -> None:
         """Wait for a clean exit, then SIGTERM, then SIGKILL; returns when every process is gone."""
-        for signum, wait in ((None, timeout), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
-            alive = [p for p in self.processes.values() if p.poll() is None]
-            if not alive:
-                return
-            for process in alive:
-                if signum is not None:
-                    try:
-                        os.killpg(process.pid, signum)
-                    except ProcessLookupError:
-                        continue
-            deadline = time.monotonic() + wait
-            for process in alive:
-                try:
-                    process.wait(timeout=max(deadline - time.monotonic(), 0.01))
-                except subprocess.TimeoutExpired:
-                    continue
+        self.supervisor.stop(timeout)
 
 
 def run_local(
@@ -181,10 +184,8 @@ def run_local(
     """
     path = path or config.run_dir or default_run_dir(config)
     if resume:
-        checkpoints = (LEARNER_CHECKPOINT, CURRICULUM_CHECKPOINT)
-        missing = [name for name in checkpoints if not (path / "checkpoints" / name).is_file()]
-        if missing:
-            raise ConfigError(f"--resume: {path} has no {', '.join(missing)} (was it a --serial run?)")
+        if not (path / "checkpoints" / LEARNER_CHECKPOINT).is_file():
+            raise ConfigError(f"--resume: {path} has no {LEARNER_CHECKPOINT} (was it a --serial run?)")
     else:
         check_new_run_folder(path, overwrite)
     local = LocalRun(config, path)
@@ -223,15 +224,21 @@ def run_local(
                         message = statuses.get_nowait()
                     if time.monotonic() >= next_line:
                         next_line += progress_interval
+                        progress.own_rejections = runtime.rejections.total
                         line = progress.line()
                         if line:
                             print(line, flush=True)
-                    failed = local.exited()
-                    if failed:
-                        code = 0 if set(failed) == {"learner"} and failed["learner"] == 0 else 1
-                        if code:
-                            print(f"a service exited early: {failed}; logs in {path / 'logs'}", flush=True)
-                        runtime.publish_stop("a service exited" if code else "done")
+                    for event in local.supervisor.poll():
+                        print(f"{event.child} {event.what}: {event.detail}", flush=True)
+                        progress.restarts = local.supervisor.restarts
+                    if local.supervisor.finished("learner"):
+                        runtime.publish_stop("done")
+                        break
+                    early = [c.name for c in local.supervisor.children.values() if c.finished or c.gave_up]
+                    if early:
+                        code = 1
+                        print(f"{', '.join(early)} stopped for good; logs in {path / 'logs'}", flush=True)
+                        runtime.publish_stop("a service exited")
                         break
             except KeyboardInterrupt:
                 interrupted.set()
@@ -239,6 +246,7 @@ def run_local(
                 print("interrupted: stopping every service (each checkpoints as it stops)", flush=True)
                 runtime.publish_stop("interrupted by user")
                 code = 130
+            progress.own_rejections = runtime.rejections.total
             line = progress.line()
             if line:
                 print(line, flush=True)

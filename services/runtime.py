@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from dcrl.protocol import Keys, ProtocolError, Status, Stop, decode_stop, encode_status, encode_stop
+from dcrl.protocol import Keys, ProtocolError, Status, Stop, check_chunk, decode_stop, encode_status, encode_stop
 from dcrl.protocol.session import (
     STATUS_QOS,
     STOP_QOS,
@@ -159,6 +159,30 @@ class LatestSlot:
         return value
 
 
+class Departures:
+    """Counts the departures of a service's instances, crashes included, from their liveliness tokens.
+
+    `take` returns True once after each departure, so a consumer drops what that service told it (a curriculum's
+    goals) exactly when it went away, and keeps whatever the next instance publishes afterwards.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._untaken = 0
+        self.total = 0
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self._lock:
+                self._untaken += 1
+                self.total += 1
+
+    def take(self) -> bool:
+        with self._lock:
+            departed, self._untaken = self._untaken > 0, 0
+        return departed
+
+
 class Rejections:
     """Counts and logs malformed messages by key; a rejected message never reaches a buffer or crashes a loop."""
 
@@ -244,6 +268,14 @@ class ServiceRuntime:
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         assert self.session is not None
         self._entities.append(self.session.declare_subscriber(key, callback))
+
+    def watch_departures(self, service: str) -> Departures:
+        """Departures of every instance of `service` from now on (a liveliness subscriber on its presence keys)."""
+        assert self.session is not None
+        departures = Departures()
+        key = f"{self.keys.root}/presence/{check_chunk('service', service)}/*"
+        self._entities.append(self.session.liveliness().declare_subscriber(key, departures.callback))
+        return departures
 
     def serve_latest(self, key: str, latest: Callable[[], bytes | None]) -> None:
         """A queryable that answers a late joiner with the newest encoded value (none yet: no reply)."""

@@ -42,6 +42,7 @@ from dcrl.services.runtime import (
     configure_logging,
     install_signal_handlers,
 )
+from dcrl.supervisor import ChildProcess, RestartPolicy, SpawnedProcess, Starter, Supervisor
 
 from .policy import Policy
 from .rollout import ExplorationNoise, run_episode
@@ -157,6 +158,7 @@ class ActorService:
         runtime.subscribe(keys.policy, self.weights.callback)
         runtime.subscribe(keys.curriculum, self.curriculum_updates.callback)
         runtime.subscribe(keys.credits, self.credit_updates.callback)
+        self.curriculum_departures = runtime.watch_departures("curriculum")
 
     def ask_for_latest(self) -> None:
         """A late joiner's one query: the newest weights and curriculum, without waiting for the next broadcast."""
@@ -175,6 +177,10 @@ class ActorService:
             if snapshot is not None and snapshot.order >= self.policy_order:
                 self.policy = Policy.from_snapshot(snapshot, self.task, self.config.ddpg)
                 self.policy_order = snapshot.order
+        if self.curriculum_departures.take() and self.curriculum is not None:
+            # Its goals may be stale by the time it returns: pursue the task's own goals until it publishes again.
+            log.warning("actor %d: the curriculum is gone; pursuing the task's goals until it returns", self.actor_id)
+            self.curriculum = None
         message = self.curriculum_updates.take()
         if message is not None:
             state = rejections.decode(lambda payload: decode_curriculum(payload, self.task), message)
@@ -259,6 +265,7 @@ class ActorService:
 
 def actor_process(config_data: dict, session: SessionConfig, run: str, actor_id: int, log_level: str) -> None:
     """Entry point of one spawned actor process."""
+    os.setsid()  # a process group of its own, so the supervisor's signals reach it and whatever it starts
     configure_logging(log_level)
     torch.set_num_threads(1)
     config = RunConfig.from_dict(config_data)
@@ -274,39 +281,49 @@ def actor_process(config_data: dict, session: SessionConfig, run: str, actor_id:
 def run_actor_group(
     config: RunConfig, session: SessionConfig, run: str, count: int, first_id: int, log_level: str
 ) -> int:
-    """Start `count` actor processes (spawn: a forked child of a Zenoh process hangs) and wait for all of them."""
+    """Run `count` actor processes under the supervisor until each has finished; a crashed one is restarted.
+
+    The processes are spawned (a forked child of a Zenoh process hangs). A restarted actor takes a fresh random id,
+    and with it a fresh seed stream, so it does not replay the episodes its predecessor played. The exit code is 1
+    if the supervisor gave up on an actor (it kept crashing), else 0.
+    """
     context = multiprocessing.get_context("spawn")
     launcher_pid = os.environ.get(PARENT_PID_VARIABLE)
     os.environ[PARENT_PID_VARIABLE] = str(os.getpid())  # the children stop if this process dies
-    processes = [
-        context.Process(
-            target=actor_process,
-            args=(config.to_dict(), session, run, first_id + index, log_level),
-            name=f"dcrl-actor-{first_id + index}",
-        )
-        for index in range(count)
-    ]
-    for process in processes:
-        process.start()
+    supervisor = Supervisor(RestartPolicy())
 
-    def forward(signum: int, _frame: object) -> None:
-        for process in processes:
-            if process.is_alive() and process.pid is not None:
-                os.kill(process.pid, signum)
+    def starter(actor_id: int) -> Starter:
+        def start(restarts: int) -> ChildProcess:
+            chosen = actor_id if restarts == 0 else random_actor_id()
+            process = context.Process(
+                target=actor_process,
+                args=(config.to_dict(), session, run, chosen, log_level),
+                name=f"dcrl-actor-{chosen}",
+            )
+            process.start()
+            return SpawnedProcess(process)
 
-    signal.signal(signal.SIGINT, forward)
-    signal.signal(signal.SIGTERM, forward)
-    while any(process.is_alive() for process in processes):
-        time.sleep(0.5)
+        return start
+
+    for index in range(count):
+        supervisor.add(f"actor {first_id + index}", starter(first_id + index))
+    stop_signal: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, _frame: stop_signal.append(signum))
+    signal.signal(signal.SIGTERM, lambda signum, _frame: stop_signal.append(signum))
+    supervisor.start_all()
+    while not supervisor.all_exited and not stop_signal:
+        time.sleep(0.2)
+        for event in supervisor.poll():
+            log.warning("%s %s: %s", event.child, event.what, event.detail)
         if launcher_pid is not None and os.getppid() != int(launcher_pid):
             log.error("the launching process is gone: stopping the actors")
-            forward(signal.SIGTERM, None)
-    for process in processes:
-        process.join()
-    failures = [p.name for p in processes if p.exitcode not in (0, -signal.SIGTERM, -signal.SIGINT)]
-    if failures:
-        log.error("actor processes failed: %s", ", ".join(failures))
-    return 1 if failures else 0
+            stop_signal.append(signal.SIGTERM)
+    if stop_signal:
+        supervisor.signal_all(stop_signal[0])
+    supervisor.stop(timeout=10.0)
+    if supervisor.failed:
+        log.error("actor processes failed for good: %s", ", ".join(supervisor.failed))
+    return 1 if supervisor.failed else 0
 
 
 def random_actor_id() -> int:

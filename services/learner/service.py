@@ -13,6 +13,7 @@ import logging
 import time
 from typing import Any
 
+import numpy as np
 import torch
 
 from dcrl.checkpoint import save_atomically
@@ -91,6 +92,7 @@ class LearnerService:
         self.metrics_publisher = runtime.declare_publisher(keys.metrics(runtime.service, runtime.instance), METRICS_QOS)
         runtime.subscribe(keys.all_episodes, self.episodes.callback)
         runtime.subscribe(keys.curriculum, self.curriculum_updates.callback)
+        self.curriculum_departures = runtime.watch_departures("curriculum")
         self.snapshot_payload: bytes | None = None
         runtime.serve_latest(keys.latest_policy, lambda: self.snapshot_payload)
         for reply in runtime.query_latest(keys.latest_curriculum, timeout=1.0):
@@ -111,6 +113,11 @@ class LearnerService:
         while message is not None:
             self._accept(message)
             message = self.episodes.get_nowait()
+        if self.curriculum_departures.take() and self.curriculum is not None:
+            # No augmentation with goals the curriculum may no longer hold; the next state it publishes restores it.
+            log.warning("the curriculum is gone: no transition augmentation until it returns")
+            self.curriculum = None
+            self.learner.set_augmentation_goals(np.zeros((0, self.task.goal_dim), np.float32))
         update = self.curriculum_updates.take()
         if update is not None:
             state = self.runtime.rejections.decode(lambda payload: decode_curriculum(payload, self.task), update)
@@ -353,6 +360,8 @@ def run_learner(
             service.load_state_dict(resume_state)
             log.info("resumed at %d env steps, policy version %d", service.env_steps, service.learner.snapshots_taken)
         service.declare()
+        # At once, so a learner that crashes before its first epoch can be restarted from a checkpoint too.
+        service.save_resume_checkpoint()
         service.run_until_done()
     finally:
         service.close()
