@@ -74,7 +74,8 @@ def main() -> None:
             runtime.subscribe(runtime.keys.all_status, statuses.callback)
             env_steps = 0.0
             next_sample = time.monotonic()
-            while time.monotonic() - started < args.minutes * 60 and not local.exited():
+            while time.monotonic() - started < args.minutes * 60 and not local.supervisor.all_exited:
+                local.supervisor.poll()  # restarts a crashed service, as the launcher does
                 message = statuses.get(timeout=0.5)
                 while message is not None:
                     status = decode_status(message.payload)
@@ -86,9 +87,9 @@ def main() -> None:
                 if time.monotonic() >= next_sample:
                     next_sample += args.interval
                     row = {"seconds": round(time.monotonic() - started, 1), "env_steps": env_steps}
-                    for name, process in local.processes.items():
-                        row[name] = rss_mib(process.pid) or 0.0
-                        for index, child in enumerate(children_of(process.pid)):
+                    for name, pid in local.pids().items():
+                        row[name] = rss_mib(pid) or 0.0
+                        for index, child in enumerate(children_of(pid)):
                             row[f"{name}.{index}"] = rss_mib(child) or 0.0
                     samples.append(row)
                     print(" ".join(f"{k}={v:.0f}" for k, v in row.items()), flush=True)

@@ -166,6 +166,11 @@ class LocalRun:
             self.supervisor.add(name, command_starter(command, environment, logs / f"{name}.log", first_start))
         self.supervisor.start_all()
 
+    def pids(self) -> dict[str, int]:
+        """The process of each service now (a restarted service has a new one)."""
+        children = self.supervisor.children.items()
+        return {name: child.process.pid for name, child in children if child.process is not None}
+
     def stop(self, timeout: float = 15.0) -> None:
         """Wait for a clean exit, then SIGTERM, then SIGKILL; returns when every process is gone."""
         self.supervisor.stop(timeout)

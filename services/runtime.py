@@ -140,17 +140,23 @@ class KeyedInbox:
 
 
 class LatestSlot:
-    """Keeps only the newest payload of a key: weights and curriculum states supersede each other."""
+    """Keeps only the newest payload of a key: weights and curriculum states supersede each other.
+
+    A payload replaced before anyone took it is counted in `superseded` (it was never decoded, so it is neither
+    accepted nor rejected): received = taken + superseded, exactly, whatever a flood sends.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._value: Received | None = None
+        self.superseded = 0
 
     def callback(self, sample: zenoh.Sample) -> None:
         self.put(Received(str(sample.key_expr), sample.payload.to_bytes()))
 
     def put(self, value: Received) -> None:
         with self._lock:
+            self.superseded += self._value is not None
             self._value = value
 
     def take(self) -> Received | None:
@@ -232,6 +238,7 @@ class ServiceRuntime:
         self.stop_requested = threading.Event()
         self.stop_reason = ""
         self.rejections = Rejections(f"{service}/{instance}")
+        self._slots: list[LatestSlot] = []
         self._last_status = 0.0
         self._entities: list[Any] = []
         self.session: zenoh.Session | None = None
@@ -241,7 +248,7 @@ class ServiceRuntime:
         session = self.session
         self._entities.append(session.liveliness().declare_token(self.keys.presence(self.service, self.instance)))
         self._status_publisher = self.declare_publisher(self.keys.status(self.service, self.instance), STATUS_QOS)
-        self._stops = LatestSlot()
+        self._stops = self.latest_slot()
         self.subscribe(self.keys.stop, self._stops.callback)
         self._watch_parent()
         return self
@@ -264,6 +271,12 @@ class ServiceRuntime:
         pub = declare_publisher(self.session, key, qos)
         self._entities.append(pub)
         return pub
+
+    def latest_slot(self) -> LatestSlot:
+        """A LatestSlot whose superseded messages the status reports (counter `superseded`)."""
+        slot = LatestSlot()
+        self._slots.append(slot)
+        return slot
 
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         assert self.session is not None
@@ -328,7 +341,8 @@ class ServiceRuntime:
         if not force and now - self._last_status < self.status_interval:
             return
         self._last_status = now
-        counters = {**counters, "rejected": float(self.rejections.total)}
+        superseded = float(sum(slot.superseded for slot in self._slots))
+        counters = {**counters, "rejected": float(self.rejections.total), "superseded": superseded}
         self._status_publisher.put(encode_status(Status(self.service, self.instance, now, counters)))
 
     def _watch_parent(self) -> None:

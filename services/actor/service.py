@@ -37,7 +37,6 @@ from dcrl.protocol.session import SessionConfig
 from dcrl.services.learner.networks import Actor, actor_weights_to_numpy
 from dcrl.services.runtime import (
     PARENT_PID_VARIABLE,
-    LatestSlot,
     ServiceRuntime,
     configure_logging,
     install_signal_handlers,
@@ -143,9 +142,9 @@ class ActorService:
         self.reset_seed: int | None = seeding.actor_env_seed(config.seed, actor_id)
         self.noise = ExplorationNoise.from_config(config.actor)
         self.template = actor_weight_template(config)
-        self.weights = LatestSlot()
-        self.curriculum_updates = LatestSlot()
-        self.credit_updates = LatestSlot()
+        self.weights = runtime.latest_slot()
+        self.curriculum_updates = runtime.latest_slot()
+        self.credit_updates = runtime.latest_slot()
         self.credits = CreditWindow(actor_id, CREDIT_WINDOW, LOST_AFTER_SECONDS)
         self.policy: Policy | None = None
         self.policy_order: tuple[int, int] = (-1, -1)  # (incarnation, version) of the policy in use

@@ -14,7 +14,7 @@ from dcrl.config import RunConfig
 from dcrl.data import CurriculumState
 from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_test_result, encode_curriculum
 from dcrl.runs import CURRICULUM_CHECKPOINT
-from dcrl.services.runtime import Inbox, ServiceRuntime
+from dcrl.services.runtime import Inbox, KeyedInbox, ServiceRuntime
 
 from .strategy import GoalStrategy, make_goal_strategy
 
@@ -34,7 +34,8 @@ class CurriculumService:
         self.task = config.task
         self.strategy = strategy or make_goal_strategy(config)
         # Episodes are small and cheap to take in; the actors' credit window bounds how many can be in flight.
-        self.episodes = Inbox("curriculum episodes", capacity=8192)
+        # One queue per actor key, read in turn: a flood on one key cannot crowd out the real actors' episodes.
+        self.episodes = KeyedInbox("curriculum episodes", capacity_per_key=256, max_keys=1024)
         self.test_results = Inbox("curriculum test results", capacity=256)
         self.episodes_seen = 0
         self.published: CurriculumState | None = None

@@ -39,7 +39,7 @@ from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, EpochTally, RunFolder, n
 from dcrl.seeding import evaluation_env_seed, evaluation_rng
 from dcrl.services.actor.policy import Policy
 from dcrl.services.actor.rollout import evaluate
-from dcrl.services.runtime import KeyedInbox, LatestSlot, Received, ServiceRuntime
+from dcrl.services.runtime import KeyedInbox, Received, ServiceRuntime
 
 from .learner import Learner
 from .ledger import MAX_ACTORS, EpisodeLedger
@@ -63,7 +63,7 @@ class LearnerService:
         # that key's messages, and the sequence numbers in the credits let the actors recover from the loss.
         self.episodes = KeyedInbox("learner episodes", capacity_per_key=64, max_keys=MAX_ACTORS)
         self.ledger = EpisodeLedger()
-        self.curriculum_updates = LatestSlot()
+        self.curriculum_updates = runtime.latest_slot()
         # This start of the learner: its snapshots supersede any earlier start's, whatever their versions.
         self.incarnation = time.time_ns() // 1_000_000
         self.env_steps = 0
