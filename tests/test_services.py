@@ -20,7 +20,7 @@ from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
 from dcrl.protocol import decode_episode, decode_metrics, decode_test_result, encode_test_result
 from dcrl.runs import read_metrics
 
-from .harness import Monitor, Services, children, port_is_bound
+from .harness import Monitor, ProcessOwner, Services, children, port_is_bound
 
 ALPHA = 0.5
 
@@ -41,8 +41,8 @@ def fast_config() -> RunConfig:
     )
 
 
-def start(tmp_path_factory, router: bool):
-    services = Services(fast_config(), tmp_path_factory.mktemp("router" if router else "peer"), router=router)
+def start(owner: ProcessOwner, folder: Path, router: bool):
+    services = Services(fast_config(), folder, owner, router=router)
     services.start(actors=2)
     monitor = Monitor(
         services, watch=(services.keys.all_episodes, services.keys.test_results, services.keys.all_metrics)
@@ -52,10 +52,13 @@ def start(tmp_path_factory, router: bool):
 
 @pytest.fixture(scope="module")
 def peer(tmp_path_factory):
-    services, monitor = start(tmp_path_factory, router=False)
-    yield services, monitor
-    monitor.close()
-    services.stop()
+    with ProcessOwner() as owner:
+        services, monitor = start(owner, tmp_path_factory.mktemp("peer"), router=False)
+        try:
+            yield services, monitor
+        finally:
+            monitor.close()
+            services.stop()
 
 
 def test_episodes_reach_learner_and_curriculum(peer):
@@ -188,8 +191,8 @@ def test_on_stop_every_process_exits_and_no_port_stays_bound(peer):
     assert rows and rows[-1]["env_steps"] >= 2000
 
 
-def test_through_a_router(tmp_path_factory):
-    services, monitor = start(tmp_path_factory, router=True)
+def test_through_a_router(processes, tmp_path):
+    services, monitor = start(processes, tmp_path, router=True)
     try:
         monitor.wait_for(
             "episodes at the learner", lambda: (monitor.counter("learner", "episodes") or 0) >= 4, 90, services
@@ -210,12 +213,12 @@ def test_through_a_router(tmp_path_factory):
     assert not port_is_bound(services.port)
 
 
-def test_stop_message_from_the_learner_ends_the_run_at_the_budget(tmp_path_factory):
+def test_stop_message_from_the_learner_ends_the_run_at_the_budget(processes, tmp_path):
     config = dataclasses.replace(
         fast_config(),
         schedule=dataclasses.replace(fast_config().schedule, total_env_steps=600, eval_every_env_steps=300),
     )
-    services = Services(config, tmp_path_factory.mktemp("budget"))
+    services = Services(config, tmp_path, processes)
     services.start(actors=2)
     try:
         for name in ("learner", "curriculum", "actors"):
@@ -232,7 +235,7 @@ def test_stop_message_from_the_learner_ends_the_run_at_the_budget(tmp_path_facto
     assert not port_is_bound(services.port)
 
 
-def test_a_late_joining_actor_gets_the_current_weights_and_curriculum_at_once(tmp_path_factory):
+def test_a_late_joining_actor_gets_the_current_weights_and_curriculum_at_once(processes, tmp_path):
     # Weights are broadcast once, at the learner's start, and the curriculum publishes only on test results (none
     # before 10**6 env steps): an actor that joins later can only have them from its `latest/*` query.
     base = fast_config()
@@ -241,7 +244,7 @@ def test_a_late_joining_actor_gets_the_current_weights_and_curriculum_at_once(tm
         schedule=dataclasses.replace(base.schedule, broadcast_every_updates=10**6, eval_every_env_steps=10**6),
         curriculum=dataclasses.replace(base.curriculum, refit_every_episodes=10**6),
     )
-    services = Services(config, tmp_path_factory.mktemp("late"))
+    services = Services(config, tmp_path, processes)
     services.start(actors=1)
     monitor = Monitor(services)
     try:
@@ -263,8 +266,8 @@ def test_a_late_joining_actor_gets_the_current_weights_and_curriculum_at_once(tm
     assert set(codes.values()) == {0}, services.logs()
 
 
-def test_training_goes_on_when_an_actor_crashes(tmp_path_factory):
-    services = Services(fast_config(), tmp_path_factory.mktemp("crash"))
+def test_training_goes_on_when_an_actor_crashes(processes, tmp_path):
+    services = Services(fast_config(), tmp_path, processes)
     services.start(actors=2)
     monitor = Monitor(services)
     try:
