@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -148,16 +149,14 @@ def test_a_cuda_device_this_machine_lacks_is_refused_before_starting(monkeypatch
     assert result.exit_code == 2 and "device = 'cuda'" in result.output
 
 
-def test_importing_dcrl_makes_openmp_threads_sleep_unless_the_user_chose():
+def test_importing_dcrl_makes_openmp_threads_sleep_unless_the_user_chose(processes):
     """Spin-waiting OpenMP threads made 2 learner threads 4x slower than 1 on a busy machine (docs/results.md)."""
     import os
-    import subprocess
-    import sys
 
     code = "import os, dcrl; print(os.environ['OMP_WAIT_POLICY'])"
     for given, expected in ((None, "PASSIVE"), ("ACTIVE", "ACTIVE")):
         environment = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
         if given is not None:
             environment["OMP_WAIT_POLICY"] = given
-        result = subprocess.run([sys.executable, "-c", code], env=environment, capture_output=True, text=True)
+        result = processes.run([sys.executable, "-c", code], timeout=300, env=environment)
         assert result.stdout.strip() == expected, result.stderr

@@ -2,44 +2,21 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import typer
 from typer.testing import CliRunner
 
 from dcrl.cli import app
 
-
-def descendants(pid: int) -> set[int]:
-    found: set[int] = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        if parent == pid:
-            child = int(stat.parent.name)
-            found |= {child} | descendants(child)
-    return found
+from .harness import alive, descendants, wait_until
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    status = Path(f"/proc/{pid}/status")
-    return status.exists() and "zombie" not in status.read_text()
-
-
-def test_ctrl_c_stops_every_process_and_keeps_the_run_folder(tmp_path):
-    run = tmp_path / "run"
-    launcher = subprocess.Popen(
+def test_ctrl_c_stops_every_process_and_keeps_the_run_folder(processes, tmp_path):
+    run, log = tmp_path / "run", tmp_path / "launcher.log"
+    launcher = processes.start(
         [
             sys.executable,
             "-m",
@@ -60,30 +37,27 @@ def test_ctrl_c_stops_every_process_and_keeps_the_run_folder(tmp_path):
             "--run-dir",
             str(run),
         ],  # fmt: skip
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+        log=log,
     )
-    lines = []
-    deadline = time.monotonic() + 120
-    assert launcher.stdout is not None
-    while time.monotonic() < deadline:
-        line = launcher.stdout.readline()
-        lines.append(line)
-        if "steps" in line and "test success" in line and not line.startswith("steps         0"):
-            break
-    # Wait for the first epoch so the run folder has something to keep.
-    while not (run / "metrics.csv").is_file() or len((run / "metrics.csv").read_text().splitlines()) < 2:
-        assert time.monotonic() < deadline, "".join(lines)
-        time.sleep(0.5)
+
+    def first_epoch_done() -> bool:  # a progress line past step 0 and an epoch in the run folder to keep
+        assert launcher.poll() is None, log.read_text()
+        progressed = any(
+            "steps" in line and "test success" in line and not line.startswith("steps         0")
+            for line in log.read_text().splitlines()
+        )
+        metrics = run / "metrics.csv"
+        return progressed and metrics.is_file() and len(metrics.read_text().splitlines()) >= 2
+
+    wait_until("the first epoch", first_epoch_done, 300, log.read_text)
     services = descendants(launcher.pid)
     assert len(services) >= 5, services  # curriculum, learner, actor group and its 2 actors
     launcher.send_signal(signal.SIGINT)
-    output, _ = launcher.communicate(timeout=60)
-    assert launcher.returncode == 130, "".join(lines) + output
+    assert launcher.wait(timeout=180) == 130, log.read_text()
+    output = log.read_text()
     assert "interrupted" in output and f"continue with: dcrl train --resume {run}" in output
-    time.sleep(1.0)
-    assert not [pid for pid in services if alive(pid)]
+    # The launcher waited for each service; only the exits of what they started may still be in flight.
+    wait_until("every service gone", lambda: not [pid for pid in services if alive(pid)], 10)
     assert (run / "config.json").is_file() and (run / "logs" / "learner.log").is_file()
     assert list(run.glob("events.out.tfevents.*"))
 
@@ -108,15 +82,12 @@ def test_every_service_command_says_what_it_does():
         assert summary[:30] in " ".join(result.output.split()), result.output
 
 
-def dcrl_train(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "dcrl", "train", *args], capture_output=True, text=True, timeout=timeout, check=False
-    )
-
-
-def test_a_distributed_run_resumes_with_its_versions_and_counters_continuing(tmp_path):
+def test_a_distributed_run_resumes_with_its_versions_and_counters_continuing(processes, tmp_path):
     from dcrl.checkpoint import load_checkpoint
     from dcrl.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, read_metrics
+
+    def dcrl_train(*args: str) -> subprocess.CompletedProcess:
+        return processes.run([sys.executable, "-m", "dcrl", "train", *args], timeout=600)
 
     run = tmp_path / "run"
     first = dcrl_train(

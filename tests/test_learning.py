@@ -21,7 +21,16 @@ from dcrl.launch import run_local
 from dcrl.runs import read_metrics
 from dcrl.serial import SerialTrainer
 
+from .harness import ProcessOwner
+
 pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(autouse=True)
+def services_started_here():
+    """run_local starts the services as children of this process: whatever a test leaves running is killed."""
+    with ProcessOwner(adopt_children=True):
+        yield
 
 
 def config_for(

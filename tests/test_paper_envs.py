@@ -11,7 +11,6 @@ import importlib
 import os
 import pickle
 import struct
-import subprocess
 import sys
 import warnings
 import zlib
@@ -26,6 +25,8 @@ from gymnasium.utils.env_checker import check_env
 import dcrl.envs
 import dcrl.envs.paper as paper
 from dcrl.envs.render import encode_png, image_name
+
+from .harness import ProcessOwner
 
 PAPER_TASK_IDS = (
     "dcrl/FetchPushObstacle-v0",
@@ -89,14 +90,14 @@ def test_task_spec_matches_the_env(env_id: str) -> None:
     env.close()
 
 
-def run_fresh(script: str) -> str:
+def run_fresh(processes: ProcessOwner, script: str) -> str:
     """Run `script` in a fresh interpreter (nothing of dcrl imported yet); returns its stdout."""
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    result = processes.run([sys.executable, "-c", script], timeout=300)
     assert result.returncode == 0, result.stderr
     return result.stdout.strip()
 
 
-def test_gymnasium_module_syntax_needs_nothing_imported_first() -> None:
+def test_gymnasium_module_syntax_needs_nothing_imported_first(processes: ProcessOwner) -> None:
     # gymnasium's "module:id" syntax imports dcrl.envs.paper, which registers every id: any gymnasium client works.
     script = (
         "import gymnasium\n"
@@ -107,10 +108,10 @@ def test_gymnasium_module_syntax_needs_nothing_imported_first() -> None:
         "    assert env.spec.max_episode_steps == 50\n"
         "print('ok')\n"
     )
-    assert run_fresh(script) == "ok"
+    assert run_fresh(processes, script) == "ok"
 
 
-def test_the_factory_finds_the_ids_without_importing_paper_itself() -> None:
+def test_the_factory_finds_the_ids_without_importing_paper_itself(processes: ProcessOwner) -> None:
     # dcrl.envs imports dcrl.envs.paper lazily, on the first task_spec or make_env.
     script = (
         "import gymnasium\n"
@@ -120,7 +121,7 @@ def test_the_factory_finds_the_ids_without_importing_paper_itself() -> None:
         "    gymnasium.make(env_id).close()\n"
         "print('ok')\n"
     )
-    assert run_fresh(script) == "ok"
+    assert run_fresh(processes, script) == "ok"
 
 
 def test_reimport_does_not_register_again() -> None:
@@ -431,11 +432,11 @@ def test_encode_png_round_trips() -> None:
     ctypes.util.find_library("OSMesa") is None,
     reason="OSMesa not found (software OpenGL for offscreen MuJoCo rendering): apt-get install -y libosmesa6",
 )
-def test_render_writes_a_picture_of_each_task(tmp_path: Path) -> None:
+def test_render_writes_a_picture_of_each_task(processes: ProcessOwner, tmp_path: Path) -> None:
     # A subprocess: MUJOCO_GL must be chosen before this process's first renderer, which may already exist.
     environment = {**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"}
     command = [sys.executable, "-m", "dcrl.envs.render", "--out", str(tmp_path), "--width", "160", "--height", "120"]
-    result = subprocess.run(command, capture_output=True, text=True, env=environment, timeout=120)
+    result = processes.run(command, timeout=600, env=environment)
     assert result.returncode == 0, result.stderr
     for env_id in PAPER_TASK_IDS:
         path = tmp_path / image_name(env_id)

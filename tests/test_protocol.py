@@ -77,6 +77,8 @@ from dcrl.protocol import (
 )
 from dcrl.protocol.codec import NAME_PATTERN, VALUE_NAME_PATTERN
 
+from .harness import wait_until
+
 # A small task keeps hypothesis fast; the real Fetch spec is exercised by the fixed-example tests.
 TASK = TaskSpec(
     env_id="Tiny-v0",
@@ -965,40 +967,69 @@ def test_episode_over_zenoh_between_two_peer_sessions() -> None:
         learner.close()
 
 
+# A mesh node: opens a session, says "open", publishes its name on a status key, prints each other name it hears
+# (once), and closes when its stdin closes.
 _NODE = textwrap.dedent(
     """
-    import json, sys, time
+    import queue, sys, threading, time
     from dcrl.protocol import Keys, SessionConfig, open_session
-    name, port, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
-    keys, heard = Keys("mesh-test"), set()
+    name, port = sys.argv[1], int(sys.argv[2])
+    keys, heard, names, closed = Keys("mesh-test"), set(), queue.Queue(), threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.read(), closed.set()), daemon=True).start()
     with open_session(SessionConfig(loopback_port=port)) as session:
-        session.declare_subscriber(keys.all_status, lambda s: heard.add(str(s.key_expr).rsplit("/", 1)[1]))
+        session.declare_subscriber(keys.all_status, lambda s: names.put(str(s.key_expr).rsplit("/", 1)[1]))
         publisher = session.declare_publisher(keys.status("actor", name))
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        print("open", flush=True)
+        while not closed.is_set():
             publisher.put(b"hello")
+            while not names.empty():
+                other = names.get()
+                if other != name and other not in heard:
+                    heard.add(other)
+                    print(other, flush=True)
             time.sleep(0.05)
-    print(json.dumps(sorted(heard - {name})))
     """
 )
 
 
-def test_default_config_meshes_processes_on_loopback_and_survives_the_rendezvous_holder() -> None:
-    """The documented default, in real processes: n0 starts first and holds the rendezvous port, n1 and n2 connect to
-    it and find each other by gossip; after n0 exits, n3 takes the port over and n1, n2 reconnect to it."""
-    port = free_loopback_port()
-    plan = [("n0", 0.0, 1.2), ("n1", 0.4, 5.0), ("n2", 0.8, 5.0), ("n3", 2.6, 2.5)]  # name, start, seconds open
-    started = time.monotonic()
-    nodes = []
-    for name, start, seconds in plan:
-        time.sleep(max(0.0, started + start - time.monotonic()))
-        command = [sys.executable, "-c", _NODE, name, str(port), str(seconds)]
-        nodes.append(subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-    heard = {}
-    for (name, _, _), node in zip(plan, nodes, strict=True):
-        out, err = node.communicate(timeout=30)
-        assert node.returncode == 0, err
-        heard[name] = json.loads(out)
+def test_default_config_meshes_processes_on_loopback_and_survives_the_rendezvous_holder(processes, tmp_path) -> None:
+    """The documented default, in real processes: n0 opens first and holds the rendezvous port, n1 and n2 connect to
+    it and find each other by gossip; after n0 has closed, n3 takes the port over and n1, n2 reconnect to it."""
+    port, nodes = free_loopback_port(), {}
+
+    def output(name: str) -> list[str]:
+        return (tmp_path / f"{name}.log").read_text().split()
+
+    def logs() -> str:
+        return "\n".join(f"{name}: {' '.join(output(name))}" for name in nodes)
+
+    def start(name: str) -> None:
+        command = [sys.executable, "-c", _NODE, name, str(port)]
+        nodes[name] = processes.start(command, log=tmp_path / f"{name}.log", stdin=subprocess.PIPE)
+
+    def hears(name: str, *others: str) -> None:
+        assert nodes[name].poll() is None, logs()
+        wait_until(f"{name} to hear {others}", lambda: {"open", *others} <= set(output(name)), 120, logs)
+
+    def close(name: str) -> None:
+        nodes[name].stdin.close()
+        assert nodes[name].wait(timeout=60) == 0, logs()
+
+    start("n0")
+    hears("n0")  # open: it holds the rendezvous port
+    start("n1")
+    start("n2")
+    hears("n0", "n1", "n2")
+    hears("n1", "n0", "n2")
+    hears("n2", "n0", "n1")
+    close("n0")
+    start("n3")
+    hears("n3", "n1", "n2")
+    hears("n1", "n3")
+    hears("n2", "n3")
+    for name in ("n1", "n2", "n3"):
+        close(name)
+    heard = {name: sorted(set(output(name)) - {"open"}) for name in nodes}
     assert heard == {"n0": ["n1", "n2"], "n1": ["n0", "n2", "n3"], "n2": ["n0", "n1", "n3"], "n3": ["n1", "n2"]}
 
 

@@ -18,6 +18,8 @@ from dcrl.presets import preset_names, preset_settings
 from dcrl.runs import RunFolder, RunFolderExistsError, read_metrics
 from dcrl.serial import SerialTrainer
 
+from .harness import wait_until
+
 # Wall time and rates differ between any two runs; everything else in metrics.csv must match exactly.
 TIMING_COLUMNS = {"wall_seconds", "episodes_per_second", "updates_per_second"}
 
@@ -179,33 +181,25 @@ def test_dcrl_train_resume_continues_the_run_and_refuses_other_settings(tmp_path
     assert not_serial.exit_code == 2 and "no config.json" in not_serial.output
 
 
-def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resumes(tmp_path):
+def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resumes(processes, tmp_path):
     import signal
-    import subprocess
     import sys
-    import time
 
-    run = tmp_path / "run"
-    process = subprocess.Popen(
+    run, log = tmp_path / "run", tmp_path / "train.log"
+    process = processes.start(
         [sys.executable, "-m", "dcrl", "train", "--serial", "--preset", "single-worker", "--env", "FetchReach-v4"]
         + ["--steps", "1000000", "--eval-every", "200", "--eval-episodes", "1", "--run-dir", str(run)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+        log=log,
     )
-    try:
-        deadline = time.monotonic() + 240
-        while not (run / "checkpoints" / "resume.pt").is_file():  # the first epoch is done and checkpointed
-            assert process.poll() is None and time.monotonic() < deadline, (
-                process.stdout.read() if process.stdout else ""
-            )
-            time.sleep(0.2)
-        process.send_signal(signal.SIGTERM)
-        output, _ = process.communicate(timeout=120)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
+
+    def checkpointed() -> bool:  # the first epoch is done and checkpointed
+        assert process.poll() is None, log.read_text()
+        return (run / "checkpoints" / "resume.pt").is_file()
+
+    wait_until("the first checkpoint", checkpointed, 300, log.read_text)
+    process.send_signal(signal.SIGTERM)
+    process.wait(timeout=180)
+    output = log.read_text()
     assert process.returncode == 0, output
     assert "SIGTERM" in output and f"dcrl train --serial --resume {run}" in output
     state = load_checkpoint(run / "checkpoints" / "resume.pt")
