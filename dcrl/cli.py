@@ -276,9 +276,11 @@ def envs() -> None:
 
 
 def main() -> None:
+    from dcrl.protocol.session import SessionError
+
     try:
         app()
-    except ConfigError as error:
+    except (ConfigError, SessionError) as error:
         typer.secho(f"error: {error}", fg=typer.colors.RED, err=True)
         sys.exit(2)
 
@@ -335,6 +337,7 @@ def service_setup(
 ):
     """The config, keys and session of a service; with `resume_dir`, the config is that run's own (or --config's)."""
     from dcrl.protocol import Keys
+    from dcrl.protocol.session import SessionError, build_zenoh_config, open_session
     from dcrl.services.runtime import configure_logging
 
     if resume_dir is not None:
@@ -345,8 +348,15 @@ def service_setup(
         config = build_config(config_file, {"env_id": env, "seed": seed})
         keys = Keys(run)
         session = session_config(mode, connect, listen, zenoh_config, port)
+        client = json.loads(build_zenoh_config(session).get_json("mode")) == "client"
     except ConfigError as error:
         raise fail(str(error)) from None
+    if client:
+        # A client fails at once without its router: say so here, in one line, not in a traceback per process.
+        try:
+            open_session(session).close()
+        except SessionError as error:
+            raise fail(f"{error}; start `dcrl router` (or zenohd) there first, or check --connect") from None
     configure_logging(log_level)
     return config, keys, session
 

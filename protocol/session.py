@@ -172,10 +172,20 @@ def open_session(config: SessionConfig, environ: Mapping[str, str] | None = None
     try:
         return zenoh.open(zenoh_config)
     except zenoh.ZError as error:
+        mode = json.loads(zenoh_config.get_json("mode"))
+
+        def endpoints(kind: str) -> str:
+            value = json.loads(zenoh_config.get_json(f"{kind}/endpoints"))
+            # zenoh may list them per mode ({"router": [...], "peer": [...]}): this mode's are the ones in force.
+            return ", ".join(value.get(mode, []) if isinstance(value, dict) else value) or "none"
+
+        if mode == "client":  # a client fails at once when none of its routers answers
+            message = f"cannot open a zenoh session: no zenoh router reachable at {endpoints('connect')}"
+            raise SessionError(message) from None
+        detail = re.sub(r"\s*at \S+\.rs:\d+\.?", "", str(error)).strip()  # without zenoh's Rust source locations
         raise SessionError(
-            f"cannot open a zenoh session (mode {zenoh_config.get_json('mode')}, listen "
-            f"{zenoh_config.get_json('listen/endpoints')}, connect {zenoh_config.get_json('connect/endpoints')}): "
-            f"{error}"
+            f"cannot open a zenoh session (mode {mode}, listen {endpoints('listen')}, "
+            f"connect {endpoints('connect')}): {detail}"
         ) from None
 
 

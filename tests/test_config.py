@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import socket
 import sys
 from pathlib import Path
 
@@ -11,6 +12,7 @@ from typer.testing import CliRunner
 from dcrl.cli import app, build_config
 from dcrl.config import ActorConfig, CurriculumConfig, DDPGConfig, Ranking, RunConfig, Strategy
 from dcrl.errors import ConfigError
+from dcrl.launch import free_loopback_port
 
 
 def with_curriculum(**changes) -> RunConfig:
@@ -160,3 +162,40 @@ def test_importing_dcrl_makes_openmp_threads_sleep_unless_the_user_chose(process
             environment["OMP_WAIT_POLICY"] = given
         result = processes.run([sys.executable, "-c", code], timeout=300, env=environment)
         assert result.stdout.strip() == expected, result.stderr
+
+
+def test_a_service_that_cannot_reach_its_router_says_so_in_one_line(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"  # nothing listens there
+    for service in (["actor", "--n", "2"], ["curriculum"], ["learner", "--run-dir", str(tmp_path / "run")]):
+        result = CliRunner().invoke(app, [*service, "--mode", "client", "--connect", endpoint])
+        assert result.exit_code == 2, result.output
+        assert result.output.splitlines() == [
+            f"error: cannot open a zenoh session: no zenoh router reachable at {endpoint}; "
+            "start `dcrl router` (or zenohd) there first, or check --connect"
+        ]
+    assert not (tmp_path / "run").exists()  # refused before anything started
+
+
+def test_the_dcrl_command_turns_a_session_failure_into_one_line(processes):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        commands = {
+            "no router": [
+                "actor",
+                "--n",
+                "2",
+                "--mode",
+                "client",
+                "--connect",
+                f"tcp/127.0.0.1:{free_loopback_port()}",
+            ],
+            "port taken": ["router", "--port", str(port)],
+        }
+        for case, command in commands.items():
+            result = processes.run([sys.executable, "-m", "dcrl", *command], timeout=300)
+            assert result.returncode == 2 and result.stdout == "", (case, result)
+            lines = result.stderr.splitlines()
+            assert len(lines) == 1 and lines[0].startswith("error: cannot open a zenoh session"), (case, lines)
+    assert f"tcp/127.0.0.1:{port}: [127.0.0.1:{port}: Address already in use" in lines[0]
