@@ -109,10 +109,10 @@ class LearnerService:
 
     def receive(self, wait: float) -> None:
         """Move arrived episodes into the pending queue, validated; block up to `wait` s when there is nothing to do."""
-        message = self.episodes.get(timeout=wait) if wait > 0 else self.episodes.get_nowait()
-        while message is not None:
+        message = self.episodes.get(timeout=wait) if wait > 0 else None
+        if message is not None:
             self._accept(message)
-            message = self.episodes.get_nowait()
+        self.drain_episodes()
         if self.curriculum_departures.take() and self.curriculum is not None:
             # No augmentation with goals the curriculum may no longer hold; the next state it publishes restores it.
             log.warning("the curriculum is gone: no transition augmentation until it returns")
@@ -163,7 +163,16 @@ class LearnerService:
             self.send_credits()
         return inserted_any
 
+    def drain_episodes(self) -> None:
+        message = self.episodes.get_nowait()
+        while message is not None:
+            self._accept(message)
+            message = self.episodes.get_nowait()
+
     def send_credits(self) -> None:
+        # Everything that arrived is in the ledger first: after a long evaluation the inbox holds episodes that the
+        # actors would otherwise take for lost.
+        self.drain_episodes()
         self._credits_sent = time.monotonic()
         self.credits_publisher.put(encode_credits(self.ledger.credits(self.incarnation, self._credits_sent)))
 
