@@ -121,6 +121,7 @@ def role_grants(keys: Keys, role: Role) -> Grants:
             serve=(keys.latest_policy,),
             query=(keys.latest_curriculum,),
             tokens=(presence(Service.LEARNER),),
+            watch=(presence(Service.CURRICULUM),),  # a departed curriculum's goals are no longer augmented with
         )
     if role is Role.CURRICULUM:
         return Grants(
@@ -135,6 +136,7 @@ def role_grants(keys: Keys, role: Role) -> Grants:
             subscribe=(keys.policy, keys.curriculum, keys.credits, keys.stop),
             query=(keys.latest_query,),
             tokens=(presence(Service.ACTOR),),
+            watch=(presence(Service.CURRICULUM),),  # a departed curriculum's goals are no longer pursued
         )
     if role is Role.OPERATOR:
         return Grants(

@@ -299,6 +299,10 @@ def test_queryables_queries_and_presence():
                           ("launcher", "operator")):  # fmt: skip
         assert roles("ingress", "liveliness_token", KEYS.presence(service, "1")) == {role}
     assert roles("ingress", "declare_liveliness_subscriber", KEYS.all_presence) == {"operator"}
+    # Actors and the learner watch the curriculum's presence: they drop its goals while it is gone.
+    curriculum_presence = f"{KEYS.root}/presence/curriculum/*"
+    assert roles("ingress", "declare_liveliness_subscriber", curriculum_presence) == {"operator", "actor", "learner"}
+    assert roles("egress", "liveliness_token", KEYS.presence("curriculum", "0")) >= {"actor", "learner"}
     assert roles("ingress", "query", "@/**") == set()
 
 
