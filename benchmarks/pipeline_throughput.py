@@ -27,9 +27,9 @@ def raw_actor(config: RunConfig, actor_id: int, seconds: float, results: multipr
     import torch
 
     from dcrl import seeding
+    from dcrl.agent.policy import Policy
+    from dcrl.agent.rollout import ExplorationNoise, run_episode
     from dcrl.envs import make_env, make_reward_function
-    from dcrl.services.actor.policy import Policy
-    from dcrl.services.actor.rollout import ExplorationNoise, run_episode
     from dcrl.services.learner import Learner
 
     torch.set_num_threads(1)

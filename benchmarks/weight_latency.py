@@ -29,7 +29,7 @@ from dcrl.protocol.session import SessionConfig, open_session
 def actor_side(config: RunConfig, port: int, index: int, ready: multiprocessing.Event) -> None:
     import torch
 
-    from dcrl.services.actor.policy import Policy
+    from dcrl.agent.policy import Policy
     from dcrl.services.actor.service import actor_weight_template
 
     torch.set_num_threads(1)

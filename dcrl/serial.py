@@ -22,13 +22,13 @@ from typing import Any
 import torch
 
 from dcrl import seeding
+from dcrl.agent.policy import Policy
+from dcrl.agent.rollout import ExplorationNoise, evaluate, run_episode
 from dcrl.checkpoint import load_checkpoint, save_atomically, snapshot_from_state, snapshot_state
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, Episode
 from dcrl.envs import make_env, make_reward_function
 from dcrl.runs import EpochMetrics, EpochTally, RunFolder, next_evaluation
-from dcrl.services.actor.policy import Policy
-from dcrl.services.actor.rollout import ExplorationNoise, evaluate, run_episode
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.learner import Learner, run_rate_limiter
 

@@ -8,14 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+from dcrl.agent import Policy, RunningNormalizer
 from dcrl.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.data import Episode
 from dcrl.envs import make_reward_function, task_spec
-from dcrl.services.actor.policy import Policy
 from dcrl.services.learner import (
     DDPG,
     Learner,
-    RunningNormalizer,
     SamplesPerInsertLimiter,
     TransitionBatch,
 )

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from dcrl.agent.rollout import ExplorationNoise, choose_goal, evaluate, run_episode
 from dcrl.data import CurriculumState
 from dcrl.envs import make_env, task_spec
-from dcrl.services.actor.rollout import ExplorationNoise, choose_goal, evaluate, run_episode
 
 
 class ConstantPolicy:

@@ -20,6 +20,9 @@ import numpy as np
 import torch
 
 from dcrl import seeding
+from dcrl.agent.networks import Actor, actor_weights_to_numpy
+from dcrl.agent.policy import Policy
+from dcrl.agent.rollout import ExplorationNoise, run_episode
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState
 from dcrl.envs import make_env
@@ -34,7 +37,6 @@ from dcrl.protocol import (
     encode_episode,
 )
 from dcrl.protocol.session import SessionConfig
-from dcrl.services.learner.networks import Actor, actor_weights_to_numpy
 from dcrl.services.runtime import (
     PARENT_PID_VARIABLE,
     ServiceRuntime,
@@ -42,9 +44,6 @@ from dcrl.services.runtime import (
     install_signal_handlers,
 )
 from dcrl.supervisor import ChildProcess, RestartPolicy, SpawnedProcess, Starter, Supervisor
-
-from .policy import Policy
-from .rollout import ExplorationNoise, run_episode
 
 log = logging.getLogger("dcrl.actor")
 

@@ -25,16 +25,13 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from dcrl.agent.networks import MAX_ACTION, Actor, Critic, actor_weights_to_numpy, init_weights
+from dcrl.agent.normalizer import RunningNormalizer
 from dcrl.config import DDPGConfig
 from dcrl.data import Episode, PolicySnapshot
 from dcrl.envs import TaskSpec
 
-from .networks import Actor, Critic, actor_weights_to_numpy, init_weights
-from .normalizer import RunningNormalizer
 from .sampling import TransitionBatch, her_future_goals
-
-MAX_ACTION = 1.0
-"""Actions are in [-1, 1] for every Fetch task."""
 
 _NORMALIZER_STREAM = 1
 """Second seed word of the generator that picks normalizer transitions; distinct from the learner's stream."""

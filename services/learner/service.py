@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from dcrl.agent.policy import Policy
+from dcrl.agent.rollout import evaluate
 from dcrl.checkpoint import save_atomically
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, PolicySnapshot, TestResult
@@ -37,8 +39,6 @@ from dcrl.protocol import (
 )
 from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, EpochTally, RunFolder, next_evaluation
 from dcrl.seeding import evaluation_env_seed, evaluation_rng
-from dcrl.services.actor.policy import Policy
-from dcrl.services.actor.rollout import evaluate
 from dcrl.services.runtime import KeyedInbox, Received, ServiceRuntime
 
 from .learner import Learner

@@ -12,12 +12,11 @@ import torch
 from torch import nn
 from torch.nn.functional import linear
 
+from dcrl.agent.networks import MAX_ACTION, Actor, load_actor_weights
+from dcrl.agent.normalizer import normalize_with_stats
 from dcrl.config import DDPGConfig
 from dcrl.data import NormalizerStats, PolicySnapshot
 from dcrl.envs import TaskSpec
-from dcrl.services.learner.ddpg import MAX_ACTION
-from dcrl.services.learner.networks import Actor, load_actor_weights
-from dcrl.services.learner.normalizer import normalize_with_stats
 
 
 class Policy:

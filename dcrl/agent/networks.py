@@ -6,6 +6,9 @@ import numpy as np
 import torch
 from torch import nn
 
+MAX_ACTION = 1.0
+"""Actions are in [-1, 1] for every Fetch task: the actor's tanh output is scaled by this."""
+
 
 def _mlp(input_dim: int, output_dim: int, hidden_size: int, hidden_layers: int) -> nn.Sequential:
     layers: list[nn.Module] = []
