@@ -479,18 +479,23 @@ def router(
     """A Zenoh router in this Python process, for hosts without the zenohd binary: services connect to it."""
     import threading
 
-    from dcrl.protocol.session import open_session
-    from dcrl.services.runtime import configure_logging, install_signal_handlers
+    from dcrl.protocol.session import build_zenoh_config, open_session
+    from dcrl.services.runtime import configure_logging, install_signal_handlers, watch_parent
 
     configure_logging(log_level)
     try:
         session = session_config("router", None, listen, zenoh_config, port)
+        # What is in force: the flags, else the config file's endpoints (a secured router's tls/...), else loopback.
+        endpoints = json.loads(build_zenoh_config(session).get_json("listen/endpoints"))
+        if isinstance(endpoints, dict):  # zenoh's per-mode form, {"router": [...], "peer": [...]}
+            endpoints = endpoints.get("router", [])
     except ConfigError as error:
         raise fail(str(error)) from None
     stop = threading.Event()
     install_signal_handlers(lambda reason: stop.set())
+    watch_parent(lambda reason: stop.set(), stop)  # started by a launcher or a test: stop with it
     with open_session(session):
-        typer.echo(f"router listening on {', '.join(listen or [f'tcp/127.0.0.1:{port}'])}")
+        typer.echo(f"router listening on {', '.join(map(str, endpoints))}")
         while not stop.is_set():
             stop.wait(0.5)
 

@@ -346,17 +346,25 @@ class ServiceRuntime:
         self._status_publisher.put(encode_status(Status(self.service, self.instance, now, counters)))
 
     def _watch_parent(self) -> None:
-        parent = os.environ.get(PARENT_PID_VARIABLE)
-        if not parent:
-            return
-        parent_pid = int(parent)
+        watch_parent(self.request_stop, self.stop_requested)
 
-        def watch() -> None:
-            while not self.stop_requested.wait(0.5):
-                if os.getppid() != parent_pid:
-                    self.request_stop("the launching process is gone")
 
-        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+def watch_parent(request_stop: Callable[[str], None], stopped: threading.Event) -> None:
+    """Ask for a stop once the launching process (DCRL_PARENT_PID, set by a supervisor) is gone: no orphan outlives
+    a SIGKILLed launcher. The one way every dcrl process learns it should stop is `request_stop`, fed by this, by
+    signals and by stop messages."""
+    parent = os.environ.get(PARENT_PID_VARIABLE)
+    if not parent:
+        return
+    parent_pid = int(parent)
+
+    def watch() -> None:
+        while not stopped.wait(0.5):
+            if os.getppid() != parent_pid:
+                request_stop("the launching process is gone")
+                return
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def configure_logging(level: str) -> None:

@@ -118,3 +118,24 @@ def test_restarts_disabled_reports_the_first_crash(supervisor: Supervisor) -> No
     supervisor.start_all()
     events = poll_until(supervisor, lambda: supervisor.failed)
     assert [event.what for event in events] == ["gave up"]
+
+
+def test_a_router_stops_when_the_process_that_started_it_is_gone(processes, tmp_path: Path) -> None:
+    """`dcrl router` watches its launcher like every service: a SIGKILLed launcher leaves no router behind."""
+    from dcrl.launch import free_loopback_port
+
+    from .harness import alive, wait_until
+
+    port, router_pid, log = free_loopback_port(), tmp_path / "router.pid", tmp_path / "router.log"
+    launcher = processes.start(
+        [
+            "sh",
+            "-c",
+            f"DCRL_PARENT_PID=$$ {PYTHON} -m dcrl router --port {port} > {log} 2>&1 & echo $! > {router_pid}; wait",
+        ]
+    )
+    wait_until("the router", lambda: "router listening on tcp/127.0.0.1" in (log.read_text() if log.is_file() else ""),
+               120, lambda: log.read_text() if log.is_file() else "")  # fmt: skip
+    router = int(router_pid.read_text())
+    os.kill(launcher.pid, 9)
+    wait_until("the router to stop", lambda: not alive(router), 30, log.read_text)
