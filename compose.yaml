@@ -7,7 +7,9 @@
 # host. Actors on other machines dial the published port: add `--router tls/<this host's name>:7447` to the init
 # so the router's certificate names it too. The dcrl containers run as the image's user dcrl (uid 1000): if you are
 # not uid 1000, `sudo chown 1000 secrets/learner.* secrets/curriculum.* secrets/actor.*` so they can read theirs.
-# The run folder (metrics.csv, TensorBoard events, checkpoints) lands in ./runs/compose on the host.
+# The run folder (metrics.csv, TensorBoard events, checkpoints) lands in the named volume `runs`, at /runs/compose:
+# docker creates it owned by the image's user, so the learner can write it on any host. Copy it out with
+#   docker compose cp learner:/runs/compose ./runs/compose
 # The eclipse/zenoh image is pinned to the eclipse-zenoh version in pyproject.toml (1.10.2): keep them equal.
 
 x-dcrl: &dcrl
@@ -44,7 +46,7 @@ services:
     <<: *dcrl
     command: ["learner", "--env", "FetchPush-v4", "--seed", "0", "--run", "compose",
               "--zenoh-config", "/run/secrets/learner.json5", "--run-dir", "/runs/compose"]
-    volumes: ["./runs:/runs"]
+    volumes: ["runs:/runs"]
     secrets:
       - {source: ca_pem, target: ca.pem}
       - {source: learner_pem, target: learner.pem}
@@ -81,3 +83,6 @@ secrets:
   actor_pem: {file: ./secrets/actor.pem}
   actor_key: {file: ./secrets/actor.key}
   actor_json5: {file: ./secrets/actor.json5}
+
+volumes:
+  runs: {}

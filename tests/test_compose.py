@@ -128,3 +128,22 @@ def test_services_agree_on_task_seed_and_run(compose):
     commands = [compose["services"][name]["command"] for name in ROLES]
     for name in ("--env", "--seed", "--run"):
         assert len({flag(command, name) for command in commands}) == 1
+
+
+def test_the_run_folder_is_a_named_volume_the_image_user_can_write(compose):
+    """A host path would be created by docker as root in a fresh clone, unwritable by the image's user."""
+    learner = compose["services"]["learner"]
+    volume, target = learner["volumes"][0].split(":")
+    assert volume in compose["volumes"] and not volume.startswith((".", "/"))
+    assert flag(learner["command"], "--run-dir").startswith(target + "/")
+    dockerfile = (COMPOSE.parent / "Dockerfile").read_text()
+    assert f"chown dcrl:dcrl {target}" in dockerfile and "USER dcrl" in dockerfile
+
+
+def test_the_image_is_pinned_and_its_build_context_is_small():
+    dockerfile = (COMPOSE.parent / "Dockerfile").read_text()
+    base = next(line.split()[1] for line in dockerfile.splitlines() if line.startswith("FROM "))
+    assert base.count(".") >= 2 and "-" in base, base  # python:3.11.11-slim-bookworm, not a floating tag
+    assert "download.pytorch.org/whl/cpu" in dockerfile  # the CPU torch its comment promises
+    ignored = (COMPOSE.parent / ".dockerignore").read_text().split()
+    assert {".venv", "runs", ".git", "secrets"} <= set(ignored)
