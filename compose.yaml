@@ -34,8 +34,10 @@ services:
 
   curriculum:
     <<: *dcrl
+    # --continue: a container restarted after a crash (restart: on-failure) resumes from the run's checkpoint.
     command: ["curriculum", "--env", "FetchPush-v4", "--seed", "0", "--run", "compose",
-              "--zenoh-config", "/run/secrets/curriculum.json5"]
+              "--zenoh-config", "/run/secrets/curriculum.json5", "--run-dir", "/runs/compose", "--continue"]
+    volumes: ["runs:/runs"]
     secrets:
       - {source: ca_pem, target: ca.pem}
       - {source: curriculum_pem, target: curriculum.pem}
@@ -45,7 +47,7 @@ services:
   learner:
     <<: *dcrl
     command: ["learner", "--env", "FetchPush-v4", "--seed", "0", "--run", "compose",
-              "--zenoh-config", "/run/secrets/learner.json5", "--run-dir", "/runs/compose"]
+              "--zenoh-config", "/run/secrets/learner.json5", "--run-dir", "/runs/compose", "--continue"]
     volumes: ["runs:/runs"]
     secrets:
       - {source: ca_pem, target: ca.pem}

@@ -306,6 +306,23 @@ LogLevel = Annotated[str, typer.Option("--log-level", help="debug, info, warning
 ResumeServiceOption = Annotated[
     bool, typer.Option("--resume", help="Continue from the checkpoint in --run-dir (its versions and counters go on).")
 ]
+ContinueOption = Annotated[
+    bool,
+    typer.Option(
+        "--continue",
+        help="Resume if --run-dir holds this service's checkpoint, else start: what a restarted service wants.",
+    ),
+]
+
+
+def resume_wanted(resume: bool, continue_run: bool, run_dir: Path | None, checkpoint: str) -> bool:
+    """--resume as given, or with --continue whether the run folder holds the service's checkpoint."""
+    if (resume or continue_run) and run_dir is None:
+        raise fail("--resume and --continue need --run-dir: the run folder that holds the checkpoint")
+    if continue_run:
+        assert run_dir is not None
+        return (run_dir / "checkpoints" / checkpoint).is_file()
+    return resume
 
 
 def session_config(
@@ -375,16 +392,16 @@ def learner(
     port: PortOption = 7447,
     log_level: LogLevel = "info",
     resume: ResumeServiceOption = False,
+    continue_run: ContinueOption = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run already in --run-dir.")] = False,
 ) -> None:
     """The DDPG + HER learner: takes episodes, trains at the samples-per-insert ratio, broadcasts weights,
     evaluates every epoch and writes the run folder."""
-    from dcrl.runs import RunFolder, default_run_dir
+    from dcrl.runs import LEARNER_CHECKPOINT, RunFolder, default_run_dir
     from dcrl.services.learner.service import run_learner
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
-    if resume and run_dir is None:
-        raise fail("--resume needs --run-dir: the run folder that holds the learner's checkpoint")
+    resume = resume_wanted(resume, continue_run, run_dir, LEARNER_CHECKPOINT)
     config, keys, session = service_setup(
         config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
     )
@@ -393,7 +410,6 @@ def learner(
     try:
         if resume:
             from dcrl.checkpoint import load_checkpoint
-            from dcrl.runs import LEARNER_CHECKPOINT
 
             checkpoint = path / "checkpoints" / LEARNER_CHECKPOINT
             if not checkpoint.is_file():
@@ -426,13 +442,14 @@ def curriculum(
     log_level: LogLevel = "info",
     run_dir: Annotated[Path | None, typer.Option(help="Run folder for the curriculum's checkpoint.")] = None,
     resume: ResumeServiceOption = False,
+    continue_run: ContinueOption = False,
 ) -> None:
     """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change."""
+    from dcrl.runs import CURRICULUM_CHECKPOINT
     from dcrl.services.curriculum.service import run_curriculum
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
-    if resume and run_dir is None:
-        raise fail("--resume needs --run-dir: the run folder that holds the curriculum's checkpoint")
+    resume = resume_wanted(resume, continue_run, run_dir, CURRICULUM_CHECKPOINT)
     config, keys, session = service_setup(
         config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
     )

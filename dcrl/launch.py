@@ -26,7 +26,7 @@ from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
-from dcrl.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir
+from dcrl.runs import LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir
 from dcrl.services.runtime import PARENT_PID_VARIABLE, Inbox, ServiceRuntime
 from dcrl.supervisor import RestartPolicy, Supervisor, command_starter
 
@@ -125,16 +125,6 @@ class LocalRun:
     def checkpoint(self, name: str) -> Path:
         return self.path / "checkpoints" / name
 
-    def learner_command(self) -> list[str]:
-        # The learner checkpoints as it starts, so a restarted learner always has a checkpoint to continue from.
-        resumes = self.checkpoint(LEARNER_CHECKPOINT).is_file()
-        return self.service_command("learner", "--run-dir", str(self.path), *(("--resume",) if resumes else ()))
-
-    def curriculum_command(self) -> list[str]:
-        # Before its first epoch a curriculum has no checkpoint: it starts again from empty buffers.
-        resumes = self.checkpoint(CURRICULUM_CHECKPOINT).is_file()
-        return self.service_command("curriculum", "--run-dir", str(self.path), *(("--resume",) if resumes else ()))
-
     def actors_command(self) -> list[str]:
         # Each start of the actors takes fresh actor ids, and with them fresh seed streams: a resumed or restarted
         # group does not replay the goals and noise of the episodes it played before.
@@ -154,11 +144,14 @@ class LocalRun:
         self.checkpoint("launches").parent.mkdir(parents=True, exist_ok=True)
         if not resume:
             self.checkpoint("launches").unlink(missing_ok=True)
-        # A new run's folder holds no checkpoint (check_new_run_folder), so each service resumes exactly when it has
-        # one: on `--resume`, and on every restart after a crash.
+        # `--continue`: each service resumes exactly when the folder holds its checkpoint (a new run's holds none,
+        # see check_new_run_folder): on `--resume`, and on every restart after a crash. The learner checkpoints as it
+        # starts, so a restarted learner always continues; a curriculum that crashed before its first epoch has no
+        # checkpoint yet and starts again from empty buffers.
+        run_dir = ("--run-dir", str(self.path), "--continue")
         commands: dict[str, Callable[[int], list[str]]] = {
-            "curriculum": lambda restarts: self.curriculum_command(),
-            "learner": lambda restarts: self.learner_command(),
+            "curriculum": lambda restarts: self.service_command("curriculum", *run_dir),
+            "learner": lambda restarts: self.service_command("learner", *run_dir),
             "actors": lambda restarts: self.actors_command(),
         }
         for name, command in commands.items():

@@ -147,3 +147,10 @@ def test_the_image_is_pinned_and_its_build_context_is_small():
     assert "download.pytorch.org/whl/cpu" in dockerfile  # the CPU torch its comment promises
     ignored = (COMPOSE.parent / ".dockerignore").read_text().split()
     assert {".venv", "runs", ".git", "secrets"} <= set(ignored)
+
+
+def test_a_restarted_learner_or_curriculum_container_continues_the_run(compose):
+    for name in ("learner", "curriculum"):
+        service = compose["services"][name]
+        assert "--continue" in service["command"] and service["restart"] == "on-failure", name
+        assert flag(service["command"], "--run-dir") == "/runs/compose"
