@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-from dcrl.envs import TaskSpec, task_spec
+from dcrl.envs.tasks import TaskSpec, task_spec
 from dcrl.errors import ConfigError
 from dcrl.presets import merge_settings, preset_names, preset_settings
 

@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 
 from dcrl.data import CurriculumState, Episode, NormalizerStats, PolicySnapshot, TestResult
-from dcrl.envs import TaskSpec
+from dcrl.envs.tasks import TaskSpec
 
 from .messages import (
     DEFAULT_LIMITS,

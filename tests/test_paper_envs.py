@@ -112,16 +112,22 @@ def test_gymnasium_module_syntax_needs_nothing_imported_first(processes: Process
 
 
 def test_the_factory_finds_the_ids_without_importing_paper_itself(processes: ProcessOwner) -> None:
-    # dcrl.envs imports dcrl.envs.paper lazily, on the first task_spec or make_env.
+    # The specs are plain data in dcrl.envs.tasks; make_env imports dcrl.envs.paper, which registers every dcrl/ id.
     script = (
         "import gymnasium\n"
         "import dcrl.envs\n"
         f"for env_id in {PAPER_TASK_IDS!r}:\n"
         "    assert dcrl.envs.task_spec(env_id).env_id == env_id\n"
+        "    dcrl.envs.make_env(env_id).close()\n"
         "    gymnasium.make(env_id).close()\n"
         "print('ok')\n"
     )
     assert run_fresh(processes, script) == "ok"
+
+
+def test_every_paper_task_has_a_spec_and_an_env_class() -> None:
+    paper_specs = {env_id for env_id, spec in dcrl.envs.TASKS.items() if spec.source == "dcrl (paper Section V.A)"}
+    assert paper_specs == set(paper.ENV_CLASSES) == set(PAPER_TASK_IDS)
 
 
 def test_reimport_does_not_register_again() -> None:

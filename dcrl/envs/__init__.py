@@ -1,16 +1,11 @@
-"""Goal-conditioned Fetch tasks: one factory for gymnasium-robotics' tasks and the paper's variants."""
+"""Goal-conditioned Fetch tasks: their specs, and one factory for gymnasium-robotics' tasks and the paper's variants.
 
-from dcrl.envs.factory import (
-    TASKS,
-    RewardFunction,
-    TaskSpec,
-    make_env,
-    make_reward_function,
-    register_task,
-    task_spec,
-)
+Importing this package loads no simulator: the specs (`dcrl.envs.tasks`) are plain data, and gymnasium,
+gymnasium-robotics and MuJoCo are imported by the first `make_env` (or `import dcrl.envs.paper`), which also registers
+the paper's `dcrl/` ids with gymnasium.
+"""
+
+from dcrl.envs.factory import RewardFunction, make_env, make_reward_function
+from dcrl.envs.tasks import TASKS, TaskSpec, register_task, task_spec
 
 __all__ = ["TASKS", "RewardFunction", "TaskSpec", "make_env", "make_reward_function", "register_task", "task_spec"]
-
-# The paper's tasks register with gymnasium on import, so `import dcrl.envs` is enough for gymnasium.make.
-from dcrl.envs import paper  # noqa: E402, F401

@@ -1,6 +1,7 @@
 """The paper's four new Fetch tasks (Section V.A), built on gymnasium-robotics' maintained MuJoCo Fetch classes.
 
-Importing this module registers them with gymnasium under the `dcrl/` namespace and with the task factory:
+Importing this module registers them with gymnasium under the `dcrl/` namespace (their specs, which need no
+simulator, are in `dcrl.envs.tasks`):
 
 | gymnasium id                | built on                   | what changes                                             |
 |-----------------------------|----------------------------|----------------------------------------------------------|
@@ -29,8 +30,7 @@ import mujoco
 import numpy as np
 from gymnasium.utils import EzPickle
 
-# The factory owns the Fetch workspace box that every task's goal bounds use.
-from dcrl.envs.factory import FETCH_GOAL_HIGH, FETCH_GOAL_LOW, TaskSpec, register_task
+from dcrl.envs.tasks import FETCH_DISTANCE_THRESHOLD, TASKS
 
 with contextlib.redirect_stderr(io.StringIO()):  # gymnasium_robotics prints a notice about Adroit envs on import
     import gymnasium_robotics.envs as _gymnasium_robotics_envs
@@ -42,10 +42,6 @@ ASSETS_DIR = Path(__file__).resolve().parent / "assets"
 """This package's scene XML files."""
 
 _GYMNASIUM_ROBOTICS_ASSETS = Path(_gymnasium_robotics_envs.__file__).resolve().parent / "assets"
-
-MAX_EPISODE_STEPS = 50
-DISTANCE_THRESHOLD = 0.05
-"""delta of Eq. 1 for every task, in metres (envs.md: success within 0.05 m of the goal)."""
 
 N_SUBSTEPS = 20
 RENDER_SIZE = 480
@@ -182,7 +178,7 @@ class _SceneFetchEnv(MujocoFetchEnv, EzPickle):
             target_offset=target_offset,
             obj_range=obj_range,
             target_range=target_range,
-            distance_threshold=DISTANCE_THRESHOLD,
+            distance_threshold=FETCH_DISTANCE_THRESHOLD,
             reward_type=reward_type,
             render_mode=render_mode,
             width=width,
@@ -450,58 +446,23 @@ class FetchThrowBallEnv(_SceneFetchEnv):
         return goal
 
 
-_TASKS: tuple[tuple[str, type[gym.Env], bool, str], ...] = (
-    (
-        "dcrl/FetchPushObstacle-v0",
-        FetchPushObstacleEnv,
-        True,
-        "push a block through the 12 cm gap between two walls to a goal on the table's far side",
-    ),
-    (
-        "dcrl/FetchPnPInAir-v0",
-        FetchPnPInAirEnv,
-        False,
-        "pick a block up and hold it at a goal 0.20 to 0.45 m above the table",
-    ),
-    (
-        "dcrl/FetchPnPObstacle-v0",
-        FetchPnPObstacleEnv,
-        False,
-        "carry a block over a wall across the table to a goal beyond it, half of them in the air",
-    ),
-    (
-        "dcrl/FetchThrowBall-v0",
-        FetchThrowBallEnv,
-        True,
-        "throw a rubber ball held in the gripper to a goal on the table beyond the arm's reach",
-    ),
-)
+ENV_CLASSES: dict[str, type[gym.Env]] = {
+    "dcrl/FetchPushObstacle-v0": FetchPushObstacleEnv,
+    "dcrl/FetchPnPInAir-v0": FetchPnPInAirEnv,
+    "dcrl/FetchPnPObstacle-v0": FetchPnPObstacleEnv,
+    "dcrl/FetchThrowBall-v0": FetchThrowBallEnv,
+}
+"""Each of the paper's tasks by gymnasium id; `dcrl.envs.tasks.TASKS` holds their specs under the same ids."""
 
 
 def _register() -> None:
-    for env_id, env_class, table_top, description in _TASKS:
+    for env_id, env_class in ENV_CLASSES.items():
         if env_id not in gym.registry:  # re-import (or importlib.reload) must not register twice
             gym.register(
                 id=env_id,
                 entry_point=f"{__name__}:{env_class.__name__}",
-                max_episode_steps=MAX_EPISODE_STEPS,
+                max_episode_steps=TASKS[env_id].max_episode_steps,
             )
-        register_task(
-            TaskSpec(
-                env_id=env_id,
-                observation_dim=25,
-                goal_dim=3,
-                action_dim=4,
-                max_episode_steps=MAX_EPISODE_STEPS,
-                distance_threshold=DISTANCE_THRESHOLD,
-                table_top=table_top,
-                default_alpha=0.5,  # the paper's explore ratio for every task but FetchSlide
-                goal_low=FETCH_GOAL_LOW,
-                goal_high=FETCH_GOAL_HIGH,
-                source="dcrl (paper Section V.A)",
-                description=description,
-            )
-        )
 
 
 _register()

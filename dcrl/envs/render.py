@@ -18,14 +18,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-import dcrl.envs.paper  # noqa: F401  (registers the dcrl/ ids)
+from dcrl.envs.paper import ENV_CLASSES  # importing it registers the dcrl/ ids with gymnasium
 
-PAPER_TASK_IDS = (
-    "dcrl/FetchPushObstacle-v0",
-    "dcrl/FetchPnPInAir-v0",
-    "dcrl/FetchPnPObstacle-v0",
-    "dcrl/FetchThrowBall-v0",
-)
+PAPER_TASK_IDS = tuple(ENV_CLASSES)
 DEFAULT_OUTPUT_DIR = Path("docs/images")
 DEFAULT_WIDTH = 480
 DEFAULT_HEIGHT = 360
