@@ -12,8 +12,9 @@ simulator, are in `dcrl.envs.tasks`):
 
 The geometry and the start and goal distributions are those of docs/tasks.md (read from the first
 author's public environment code); the scenes are this package's XML in `assets/`, which include gymnasium-robotics'
-own Fetch robot and materials (see `load_scene`). All four keep the Fetch observation (25-D), action (4-D), goal
-(3-D, the object's position), sparse reward (0 within 0.05 m of the goal, else -1), 20 substeps and 50 steps.
+own Fetch robot and materials (see `load_scene`), and what else sets one scene's env apart is a row of the scene
+table below (`Scene`). All four keep the Fetch observation (25-D), action (4-D), goal (3-D, the object's position),
+sparse reward (0 within 0.05 m of the goal, else -1), 20 substeps and 50 steps.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 from xml.etree import ElementTree
 
 import gymnasium as gym
@@ -48,7 +50,9 @@ RENDER_SIZE = 480
 """gymnasium-robotics' default frame size."""
 
 # Fetch's standard base placement (FetchPush-v4 and FetchPickAndPlace-v4); FetchThrowBall moves slide0 back.
-_ROBOT_BASE_QPOS = {"robot0:slide0": 0.405, "robot0:slide1": 0.48, "robot0:slide2": 0.0}
+_ROBOT_BASE_SLIDE0 = 0.405
+_ROBOT_BASE_SLIDE1 = 0.48
+_ROBOT_BASE_SLIDE2 = 0.0
 _IDENTITY_QUAT = [1.0, 0.0, 0.0, 0.0]
 
 _OBJECT_RANGE = 0.15
@@ -72,31 +76,91 @@ PUSH_OBSTACLE_GOAL_MIN_X = 1.075
 PUSH_OBSTACLE_GOAL_Y = (0.5, 1.0)
 """FetchPush-Obstacle goals: x from 1.075 (+ block half-size) up to the wall's near face, y in 0.5 to 1.0 (envs.md)."""
 
-THROW_BASE_SLIDE0 = 0.05
-"""FetchThrowBall's robot base sits 0.355 m further back than Fetch's usual 0.405 (envs.md)."""
-THROW_TARGET_RANGE = 0.3
-THROW_TARGET_OFFSET = (0.4, 0.0, 0.0)
-"""FetchThrowBall goals: gripper start + U(-0.3, 0.3)^3 + (0.4, 0, 0), on the table: beyond the arm's reach."""
 THROW_RANDOM_HOLD_STEPS = 10
 """Each reset moves the held ball with 10 random steps, so that episodes start from different poses (envs.md)."""
 
+_GRIPPER_OPEN = 1.0
+_GRIPPER_CLOSED = -1.0
 
-def _camera(
-    distance: float, azimuth: float, elevation: float, lookat: tuple[float, float, float]
-) -> dict[str, float | np.ndarray]:
-    """A MuJoCo free-camera pose (gymnasium's default_camera_config): the view that "human" and "rgb_array" show."""
-    return {"distance": distance, "azimuth": azimuth, "elevation": elevation, "lookat": np.array(lookat)}
+
+@dataclass(frozen=True)
+class Camera:
+    """A MuJoCo free-camera pose: the view that "human" and "rgb_array" show."""
+
+    distance: float
+    azimuth: float
+    elevation: float
+    lookat: tuple[float, float, float]
+
+    def config(self) -> dict[str, float | np.ndarray]:
+        """The pose as gymnasium's MuJoCo renderer takes it (an env's `default_camera_config`)."""
+        return {
+            "distance": self.distance,
+            "azimuth": self.azimuth,
+            "elevation": self.elevation,
+            "lookat": np.array(self.lookat),
+        }
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One of this package's Fetch scenes and the gymnasium-robotics settings that its task's env is built with.
+
+    The defaults are FetchPush-v4's; each scene states how it differs.
+    """
+
+    xml: str
+    """The scene's file in `assets/`."""
+    camera: Camera
+    object_rest: tuple[float, float, float]
+    """Where the object sits while the scene is set up; each task's reset then places it."""
+    obstacle_geoms: tuple[str, ...] = ()
+    """The scene's walls, by geom name: each a world-fixed, unrotated box (`Box.of_geom`)."""
+    robot_base_x: float = _ROBOT_BASE_SLIDE0
+    """The robot base's slide0 joint: how far along x the whole robot stands."""
+    block_gripper: bool = False
+    """The fingers are held closed (a push task)."""
+    gripper_extra_height: float = 0.0
+    """How far above the object's resting height the gripper starts."""
+    # The settings of gymnasium-robotics' own start and goal samplers. The block tasks here draw their starts and
+    # goals themselves; FetchThrowBall's goals use target_offset and target_range.
+    target_in_the_air: bool = False
+    target_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    object_range: float = _OBJECT_RANGE
+    target_range: float = _OBJECT_RANGE
 
 
 # Each view shows what makes the task: the walls and the gap, the wall and the goals beyond it, the goal in the air,
 # the ball in the gripper above the large table.
-PUSH_OBSTACLE_CAMERA = _camera(1.5, 215.0, -50.0, (1.25, 0.75, 0.42))
-PNP_IN_AIR_CAMERA = _camera(1.4, 150.0, -20.0, (1.3, 0.75, 0.6))
-PNP_OBSTACLE_CAMERA = _camera(1.4, 150.0, -30.0, (1.3, 0.75, 0.5))
-THROW_CAMERA = _camera(1.6, 150.0, -25.0, (1.25, 0.75, 0.5))
-
-_GRIPPER_OPEN = 1.0
-_GRIPPER_CLOSED = -1.0
+PUSH_OBSTACLE_SCENE = Scene(
+    xml="push_obstacle.xml",
+    camera=Camera(1.5, 215.0, -50.0, (1.25, 0.75, 0.42)),
+    object_rest=(1.45, 1.0, 0.425),
+    obstacle_geoms=("wall0", "wall1"),
+    block_gripper=True,
+)
+PNP_OBSTACLE_SCENE = Scene(
+    xml="pick_and_place_obstacle.xml",
+    camera=Camera(1.4, 150.0, -30.0, (1.3, 0.75, 0.5)),
+    object_rest=(1.3, 0.65, 0.425),
+    obstacle_geoms=("wall0",),
+    gripper_extra_height=0.2,
+    target_in_the_air=True,
+)
+THROW_BALL_SCENE = Scene(
+    xml="throw_ball.xml",
+    camera=Camera(1.6, 150.0, -25.0, (1.25, 0.75, 0.5)),
+    # The ball rests on the far corner of the table until _env_setup puts it in the gripper.
+    object_rest=(1.7, 1.1, 0.43),
+    # 0.355 m further back than Fetch's usual 0.405: the gripper starts near x = 1.0, the goals lie beyond its reach.
+    robot_base_x=0.05,
+    # Goals: gripper start + U(-0.3, 0.3)^3 + (0.4, 0, 0), on the table.
+    target_offset=(0.4, 0.0, 0.0),
+    object_range=0.0,
+    target_range=0.3,
+)
+PNP_IN_AIR_CAMERA = Camera(1.4, 150.0, -20.0, (1.3, 0.75, 0.6))
+"""FetchPnP-InAir keeps FetchPickAndPlace-v4's own scene; only the view is its own."""
 
 
 def load_scene(scene_path: Path) -> mujoco.MjModel:
@@ -149,35 +213,35 @@ class Box:
 class _SceneFetchEnv(MujocoFetchEnv, EzPickle):
     """A gymnasium-robotics MuJoCo Fetch env whose scene is one of this package's XML files (see `load_scene`)."""
 
+    scene: ClassVar[Scene]
+    """Each task's class names its scene."""
+
     def __init__(
         self,
-        scene: str,
-        camera: dict,
-        initial_qpos: dict,
-        block_gripper: bool,
-        gripper_extra_height: float,
-        target_in_the_air: bool,
-        target_offset: float | np.ndarray,
-        obj_range: float,
-        target_range: float,
-        reward_type: str,
-        render_mode: str | None,
-        width: int,
-        height: int,
+        reward_type: str = "sparse",
+        render_mode: str | None = None,
+        width: int = RENDER_SIZE,
+        height: int = RENDER_SIZE,
     ) -> None:
+        scene = self.scene
         MujocoFetchEnv.__init__(
             self,
-            default_camera_config=camera,
-            model_path=str(ASSETS_DIR / scene),
-            initial_qpos=initial_qpos,
+            default_camera_config=scene.camera.config(),
+            model_path=str(ASSETS_DIR / scene.xml),
+            initial_qpos={
+                "robot0:slide0": scene.robot_base_x,
+                "robot0:slide1": _ROBOT_BASE_SLIDE1,
+                "robot0:slide2": _ROBOT_BASE_SLIDE2,
+                "object0:joint": [*scene.object_rest, *_IDENTITY_QUAT],
+            },
             n_substeps=N_SUBSTEPS,
             has_object=True,
-            block_gripper=block_gripper,
-            gripper_extra_height=gripper_extra_height,
-            target_in_the_air=target_in_the_air,
-            target_offset=target_offset,
-            obj_range=obj_range,
-            target_range=target_range,
+            block_gripper=scene.block_gripper,
+            gripper_extra_height=scene.gripper_extra_height,
+            target_in_the_air=scene.target_in_the_air,
+            target_offset=np.array(scene.target_offset),
+            obj_range=scene.object_range,
+            target_range=scene.target_range,
             distance_threshold=FETCH_DISTANCE_THRESHOLD,
             reward_type=reward_type,
             render_mode=render_mode,
@@ -186,6 +250,11 @@ class _SceneFetchEnv(MujocoFetchEnv, EzPickle):
         )
         # Pickling rebuilds the task from its own constructor's arguments, which are these four for every task.
         EzPickle.__init__(self, reward_type=reward_type, render_mode=render_mode, width=width, height=height)
+        self.obstacles: tuple[Box, ...] = tuple(Box.of_geom(self.model, name) for name in scene.obstacle_geoms)
+        self._measure_scene()
+
+    def _measure_scene(self) -> None:
+        """Read what the task's sampling needs from the compiled scene (walls, the block's size); once, when built."""
 
     # Set by BaseRobotEnv: the joint -> qpos dict passed in, replaced by the full qpos once the scene is set up.
     initial_qpos: dict[str, float | list[float]] | np.ndarray
@@ -239,29 +308,9 @@ class FetchPushObstacleEnv(_SceneFetchEnv):
     through the gap.
     """
 
-    def __init__(
-        self,
-        reward_type: str = "sparse",
-        render_mode: str | None = None,
-        width: int = RENDER_SIZE,
-        height: int = RENDER_SIZE,
-    ) -> None:
-        super().__init__(
-            scene="push_obstacle.xml",
-            camera=PUSH_OBSTACLE_CAMERA,
-            initial_qpos={**_ROBOT_BASE_QPOS, "object0:joint": [1.45, 1.0, 0.425, *_IDENTITY_QUAT]},
-            block_gripper=True,
-            gripper_extra_height=0.0,
-            target_in_the_air=False,
-            target_offset=0.0,
-            obj_range=_OBJECT_RANGE,
-            target_range=_OBJECT_RANGE,
-            reward_type=reward_type,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-        )
-        self.obstacles: tuple[Box, ...] = (Box.of_geom(self.model, "wall0"), Box.of_geom(self.model, "wall1"))
+    scene = PUSH_OBSTACLE_SCENE
+
+    def _measure_scene(self) -> None:
         self.object_half_size = self._object_half_size()
         wall = self.obstacles[0]
         self._wall_x = float(wall.center[0])
@@ -296,7 +345,7 @@ class FetchPnPInAirEnv(MujocoFetchPickAndPlaceEnv):
     ) -> None:
         super().__init__(
             reward_type=reward_type,
-            default_camera_config=PNP_IN_AIR_CAMERA,
+            default_camera_config=PNP_IN_AIR_CAMERA.config(),
             render_mode=render_mode,
             width=width,
             height=height,
@@ -317,29 +366,9 @@ class FetchPnPObstacleEnv(_SceneFetchEnv):
     (y 0.875 to 1.075), half of them on the table and half lifted by U(0, 0.35): the block must be carried over.
     """
 
-    def __init__(
-        self,
-        reward_type: str = "sparse",
-        render_mode: str | None = None,
-        width: int = RENDER_SIZE,
-        height: int = RENDER_SIZE,
-    ) -> None:
-        super().__init__(
-            scene="pick_and_place_obstacle.xml",
-            camera=PNP_OBSTACLE_CAMERA,
-            initial_qpos={**_ROBOT_BASE_QPOS, "object0:joint": [1.3, 0.65, 0.425, *_IDENTITY_QUAT]},
-            block_gripper=False,
-            gripper_extra_height=0.2,
-            target_in_the_air=True,
-            target_offset=0.0,
-            obj_range=_OBJECT_RANGE,
-            target_range=_OBJECT_RANGE,
-            reward_type=reward_type,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-        )
-        self.obstacles: tuple[Box, ...] = (Box.of_geom(self.model, "wall0"),)
+    scene = PNP_OBSTACLE_SCENE
+
+    def _measure_scene(self) -> None:
         self.object_half_size = self._object_half_size()
         self._wall_y = float(self.obstacles[0].center[1])
 
@@ -367,33 +396,7 @@ class FetchThrowBallEnv(_SceneFetchEnv):
     between the fingers at a random pose; to reach a goal the agent has to throw it (or let it roll).
     """
 
-    def __init__(
-        self,
-        reward_type: str = "sparse",
-        render_mode: str | None = None,
-        width: int = RENDER_SIZE,
-        height: int = RENDER_SIZE,
-    ) -> None:
-        super().__init__(
-            scene="throw_ball.xml",
-            camera=THROW_CAMERA,
-            # The ball rests on the far corner of the table until _env_setup puts it in the gripper.
-            initial_qpos={
-                **_ROBOT_BASE_QPOS,
-                "robot0:slide0": THROW_BASE_SLIDE0,
-                "object0:joint": [1.7, 1.1, 0.43, *_IDENTITY_QUAT],
-            },
-            block_gripper=False,
-            gripper_extra_height=0.0,
-            target_in_the_air=False,
-            target_offset=np.array(THROW_TARGET_OFFSET),
-            obj_range=0.0,
-            target_range=THROW_TARGET_RANGE,
-            reward_type=reward_type,
-            render_mode=render_mode,
-            width=width,
-            height=height,
-        )
+    scene = THROW_BALL_SCENE
 
     def _env_setup(self, initial_qpos: dict[str, float | list[float]]) -> None:
         # The standard Fetch setup: the gripper moves to its start (at the ball's height: gripper_extra_height 0),
