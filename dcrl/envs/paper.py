@@ -10,11 +10,11 @@ simulator, are in `dcrl.envs.tasks`):
 | `dcrl/FetchPnPObstacle-v0`  | FetchPickAndPlace-v4       | a wall across the table between the start and the goals  |
 | `dcrl/FetchThrowBall-v0`    | a larger Fetch table scene | a bouncy ball held in the gripper, goals out of reach    |
 
-The geometry and the start and goal distributions are those of docs/tasks.md (read from the first
-author's public environment code); the scenes are this package's XML in `assets/`, which include gymnasium-robotics'
-own Fetch robot and materials (see `load_scene`), and what else sets one scene's env apart is a row of the scene
-table below (`Scene`). All four keep the Fetch observation (25-D), action (4-D), goal (3-D, the object's position),
-sparse reward (0 within 0.05 m of the goal, else -1), 20 substeps and 50 steps.
+The geometry and the start and goal distributions are those of docs/tasks.md; the scenes are this package's XML in
+`assets/`, which include gymnasium-robotics' own Fetch robot and materials (see `load_scene`), and what else sets one
+scene's env apart is a row of the scene table below (`Scene`). All four keep the Fetch observation (25-D), action
+(4-D), goal (3-D, the object's position), sparse reward (0 within 0.05 m of the goal, else -1), 20 substeps and
+50 steps.
 """
 
 from __future__ import annotations
@@ -56,16 +56,16 @@ _ROBOT_BASE_SLIDE2 = 0.0
 _IDENTITY_QUAT = [1.0, 0.0, 0.0, 0.0]
 
 _OBJECT_RANGE = 0.15
-"""Block start: gripper xy + U(-0.15, 0.15)^2 on every block task (envs.md), as in FetchPush-v4."""
+"""Block start: gripper xy + U(-0.15, 0.15)^2 on every block task (docs/tasks.md), as in FetchPush-v4."""
 _MIN_START_DISTANCE = 0.1
 """...resampled until at least 0.1 m (in xy) from the gripper."""
 
 PNP_IN_AIR_MIN_HEIGHT = 0.2
 PNP_IN_AIR_MAX_HEIGHT = 0.45
-"""FetchPnP-InAir goals lie 0.20 to 0.45 m above the table (MEGA's hard pick-and-place; envs.md)."""
+"""FetchPnP-InAir goals lie 0.20 to 0.45 m above the table (MEGA's hard pick-and-place)."""
 
 PNP_OBSTACLE_START_CLEARANCE = 0.06
-"""FetchPnP-Obstacle: the block's centre starts at least 6 cm below the wall's centre line in y (envs.md)."""
+"""FetchPnP-Obstacle: the block's centre starts at least 6 cm below the wall's centre line in y."""
 PNP_OBSTACLE_GOAL_X = (1.075, 1.45)
 PNP_OBSTACLE_GOAL_Y = (0.85, 1.1)
 """FetchPnP-Obstacle goal box beyond the wall (the y range is narrowed by the block half-size on both sides)."""
@@ -74,10 +74,10 @@ PNP_OBSTACLE_MAX_AIR = 0.35
 
 PUSH_OBSTACLE_GOAL_MIN_X = 1.075
 PUSH_OBSTACLE_GOAL_Y = (0.5, 1.0)
-"""FetchPush-Obstacle goals: x from 1.075 (+ block half-size) up to the wall's near face, y in 0.5 to 1.0 (envs.md)."""
+"""FetchPush-Obstacle goals: x from 1.075 (+ block half-size) up to the wall's near face, y in 0.5 to 1.0."""
 
 THROW_RANDOM_HOLD_STEPS = 10
-"""Each reset moves the held ball with 10 random steps, so that episodes start from different poses (envs.md)."""
+"""Each reset moves the held ball with 10 random steps, so that episodes start from different poses."""
 
 _GRIPPER_OPEN = 1.0
 _GRIPPER_CLOSED = -1.0
@@ -405,7 +405,7 @@ class FetchThrowBallEnv(_SceneFetchEnv):
         self._grasp_ball()
 
     def _grasp_ball(self) -> None:
-        """Open the gripper, put the ball on the table between the fingers, close them, lift (envs.md's reset)."""
+        """Open the gripper, put the ball on the table between the fingers, close them, lift (docs/tasks.md)."""
         for _ in range(5):
             self._advance(np.array([0.0, 0.0, 0.0, _GRIPPER_OPEN]))
         grip = self._utils.get_site_xpos(self.model, self.data, "robot0:grip")
