@@ -264,9 +264,8 @@ def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False)
 @app.command()
 def envs() -> None:
     """List every task dcrl can train on, its goal space and where it comes from."""
-    from dcrl.envs import TASKS, task_spec
+    from dcrl.envs import TASKS
 
-    task_spec("FetchPush-v4")  # registers the paper's tasks too
     typer.echo(f"{'id':<28} {'obs':>4} {'goal':>4} {'act':>4} {'delta':>6} {'steps':>5}  source: description")
     for spec in sorted(TASKS.values(), key=lambda s: s.env_id):
         typer.echo(

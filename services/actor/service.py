@@ -36,7 +36,7 @@ from dcrl.protocol import (
     decode_policy,
     encode_episode,
 )
-from dcrl.protocol.session import SessionConfig
+from dcrl.protocol.session import SessionConfig, SessionError
 from dcrl.services.runtime import (
     PARENT_PID_VARIABLE,
     ServiceRuntime,
@@ -267,13 +267,18 @@ def actor_process(config_data: dict, session: SessionConfig, run: str, actor_id:
     configure_logging(log_level)
     torch.set_num_threads(1)
     config = RunConfig.from_dict(config_data)
-    with ServiceRuntime("actor", str(actor_id), Keys(run), session) as runtime:
-        install_signal_handlers(runtime.request_stop)
-        service = ActorService(config, runtime, actor_id)
-        try:
-            service.run()
-        finally:
-            service.close()
+    try:
+        with ServiceRuntime("actor", str(actor_id), Keys(run), session) as runtime:
+            install_signal_handlers(runtime.request_stop)
+            service = ActorService(config, runtime, actor_id)
+            try:
+                service.run()
+            finally:
+                service.close()
+    except SessionError as error:  # only opening the session raises it (the router went away meanwhile)
+        # One line, not a traceback per process; the exit code tells the supervisor it failed.
+        log.error("actor %d: %s", actor_id, error)
+        raise SystemExit(2) from None
 
 
 def run_actor_group(
