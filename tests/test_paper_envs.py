@@ -10,10 +10,8 @@ import ctypes.util
 import importlib
 import os
 import pickle
-import struct
 import sys
 import warnings
-import zlib
 from pathlib import Path
 
 import gymnasium as gym
@@ -21,10 +19,11 @@ import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from PIL import Image
 
 import dcrl.envs
 import dcrl.envs.paper as paper
-from dcrl.envs.render import encode_png, image_name
+from dcrl.envs.render import image_name, write_png
 
 from .harness import ProcessOwner
 
@@ -400,37 +399,17 @@ def test_batched_compute_reward_agrees_with_is_success(env_id: str) -> None:
 # --- rendering ----------------------------------------------------------------------------------------------------
 
 
-def decode_png(data: bytes) -> np.ndarray:
-    """Decode an 8-bit RGB, non-interlaced PNG whose rows all use filter 0 (what encode_png writes)."""
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    position, idat, width, height = 8, b"", 0, 0
-    while position < len(data):
-        (length,) = struct.unpack(">I", data[position : position + 4])
-        kind, payload = data[position + 4 : position + 8], data[position + 8 : position + 8 + length]
-        if kind == b"IHDR":
-            width, height, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", payload)
-            assert (depth, colour, interlace) == (8, 2, 0)
-        elif kind == b"IDAT":
-            idat += payload
-        position += 12 + length
-    rows = np.frombuffer(zlib.decompress(idat), dtype=np.uint8).reshape(height, 1 + width * 3)
-    assert np.all(rows[:, 0] == 0)
-    return rows[:, 1:].reshape(height, width, 3)
-
-
 def load_png(path: Path) -> np.ndarray:
-    """An RGB PNG that dcrl.envs.render wrote: with Pillow when it is installed (it wrote it then), else ours."""
-    try:
-        from PIL import Image
-    except ImportError:
-        return decode_png(path.read_bytes())
     with Image.open(path) as image:
         return np.asarray(image.convert("RGB"))
 
 
-def test_encode_png_round_trips() -> None:
+def test_write_png_round_trips(tmp_path: Path) -> None:
     image = np.random.default_rng(0).integers(0, 256, size=(7, 11, 3), dtype=np.uint8)
-    np.testing.assert_array_equal(decode_png(encode_png(image)), image)
+    write_png(tmp_path / "image.png", image)
+    np.testing.assert_array_equal(load_png(tmp_path / "image.png"), image)
+    with pytest.raises(ValueError, match="H x W x 3 uint8"):
+        write_png(tmp_path / "bad.png", image.astype(np.float32))
     assert image_name("dcrl/FetchPushObstacle-v0") == "FetchPushObstacle.png"
 
 

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import struct
-import zlib
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from PIL import Image
 
 from dcrl.envs.paper import ENV_CLASSES  # importing it registers the dcrl/ ids with gymnasium
 
@@ -46,33 +45,11 @@ def render_task(env_id: str, width: int, height: int, seed: int) -> np.ndarray:
 
 
 def write_png(path: Path, rgb: np.ndarray) -> None:
-    """Write an RGB uint8 image as PNG: with Pillow where it is installed, else with a minimal encoder (zlib)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        from PIL import Image
-    except ImportError:
-        path.write_bytes(encode_png(rgb))
-    else:
-        Image.fromarray(rgb, mode="RGB").save(path)
-
-
-def encode_png(rgb: np.ndarray) -> bytes:
-    """A PNG file (8-bit RGB, no interlacing) of an H x W x 3 uint8 array; every row uses filter type 0 (none)."""
+    """Write an RGB uint8 image (H x W x 3) as PNG, with Pillow."""
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected an H x W x 3 uint8 array, got {rgb.dtype} {rgb.shape}")
-    height, width, _ = rgb.shape
-    rows = np.concatenate([np.zeros((height, 1), dtype=np.uint8), rgb.reshape(height, width * 3)], axis=1)
-
-    def chunk(kind: bytes, payload: bytes) -> bytes:
-        return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
-
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)  # bit depth 8, colour type 2 (RGB)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + chunk(b"IHDR", header)
-        + chunk(b"IDAT", zlib.compress(rows.tobytes(), 9))
-        + chunk(b"IEND", b"")
-    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(rgb, mode="RGB").save(path)
 
 
 def main(argv: list[str] | None = None) -> None:
