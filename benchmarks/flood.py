@@ -89,7 +89,7 @@ def main() -> None:
             return {
                 "time": time.monotonic(),
                 "actor_episodes": sum(c.get("episodes", 0.0) for c in actors),
-                "actor_written_off": sum(c.get("episodes_lost", 0.0) for c in actors),
+                "actor_written_off": sum(c.get("episodes_written_off", 0.0) for c in actors),
                 "learner_episodes": learner.get("episodes", 0.0),
                 "learner_lost": learner.get("episodes_lost", 0.0),
                 "overflowed": learner.get("overflowed", 0.0),

@@ -81,7 +81,9 @@ class Progress:
         self.last_line, self.last_steps, self.last_episodes, self.last_updates = now, steps, episodes, updates
         total = self.counter("learner", "total_env_steps")
         rejected = self.own_rejections + int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
-        lost = int(self.counter("learner", "episodes_lost") + self.counter("actor", "episodes_lost"))
+        # The learner counts every gap in an actor's sequence numbers, the written-off episodes too once the actor
+        # publishes again: its count alone is the number lost.
+        lost = int(self.counter("learner", "episodes_lost"))
         stalled = self.counter("learner", "stalled_seconds")
         return (
             f"steps {int(steps):>9,d}/{int(total):,d}  episodes/s {rates[0]:6.1f}  updates/s {rates[1]:6.1f}  "

@@ -52,7 +52,7 @@ def test_a_lost_episode_behind_a_received_one_is_not_in_flight() -> None:
     window.record_published(now=1.1)  # 2: arrives
     window.update(Credits(7, {0: 2}, {}), now=1.5)
     assert window.in_flight == 0 and window.open
-    assert window.lost == 0  # the learner counts gaps; the actor only what it writes off
+    assert window.written_off == 0  # the learner counts gaps; the actor only what it writes off
 
 
 def test_a_lost_last_episode_is_written_off_after_the_timeout_while_credits_arrive() -> None:
@@ -62,9 +62,9 @@ def test_a_lost_last_episode_is_written_off_after_the_timeout_while_credits_arri
     window.record_published(now=1.0)
     window.record_published(now=2.0)
     window.update(Credits(7, {}, {}), now=11.5)  # episode 1 is 10.5 s old, episode 2 only 9.5 s
-    assert window.in_flight == 1 and window.lost == 1 and window.open
+    assert window.in_flight == 1 and window.written_off == 1 and window.open
     window.update(Credits(7, {}, {}), now=12.5)
-    assert window.in_flight == 0 and window.lost == 2
+    assert window.in_flight == 0 and window.written_off == 2
 
 
 def test_held_back_episodes_are_never_written_off() -> None:
@@ -73,7 +73,7 @@ def test_held_back_episodes_are_never_written_off() -> None:
     window.record_published(now=1.0)
     window.record_published(now=2.0)
     window.update(Credits(7, {0: 2}, {0: 2}), now=500.0)  # a learner far behind its ratio holds both
-    assert window.in_flight == 2 and window.lost == 0 and not window.open
+    assert window.in_flight == 2 and window.written_off == 0 and not window.open
 
 
 def test_a_restarted_learner_starts_the_count_afresh() -> None:

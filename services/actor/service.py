@@ -77,7 +77,7 @@ class CreditWindow:
         self.window = window
         self.lost_after = lost_after
         self.sequence = 0  # of the last episode published; the first is 1
-        self.lost = 0  # episodes written off: never received by the learner
+        self.written_off = 0  # episodes never received by the learner that this actor stopped waiting for
         self._published_at: dict[int, float] = {}  # sequence -> time, of episodes not known to be received
         self._incarnation: int | None = None
         self._received = 0  # highest sequence the current learner incarnation has received (or written off)
@@ -107,7 +107,7 @@ class CreditWindow:
         if overdue:
             log.warning("actor %d: %d episodes never reached the learner in %.0f s; writing them off",
                         self.actor_id, len(overdue), self.lost_after)  # fmt: skip
-            self.lost += len(overdue)
+            self.written_off += len(overdue)
             self._received = max(overdue)
             for sequence in [s for s in self._published_at if s <= self._received]:
                 del self._published_at[sequence]
@@ -240,7 +240,7 @@ class ActorService:
             "curriculum_version": float(self.curriculum.version if self.curriculum else -1),
             "epsilon": self.curriculum.epsilon if self.curriculum else 0.0,
             "in_flight": float(self.credits.in_flight),
-            "episodes_lost": float(self.credits.lost),
+            "episodes_written_off": float(self.credits.written_off),
             "learner_incarnation": float(self.policy_order[0]),
             "waited_seconds": self.counters.waited_seconds,
         }
