@@ -54,7 +54,6 @@ class Progress:
     last_steps: float = 0.0
     last_episodes: float = 0.0
     last_updates: float = 0.0
-    own_rejections: int = 0  # messages the launcher itself refused (status it could not decode)
     restarts: int = 0
 
     def add(self, status: Status) -> None:
@@ -80,7 +79,8 @@ class Progress:
         rates = (episodes - self.last_episodes) / elapsed, (updates - self.last_updates) / elapsed
         self.last_line, self.last_steps, self.last_episodes, self.last_updates = now, steps, episodes, updates
         total = self.counter("learner", "total_env_steps")
-        rejected = self.own_rejections + int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
+        # Every instance's own count, the launcher's among them (it publishes a status like every service).
+        rejected = int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
         # The learner counts every gap in an actor's sequence numbers, the written-off episodes too once the actor
         # publishes again: its count alone is the number lost.
         lost = int(self.counter("learner", "episodes_lost"))
@@ -224,13 +224,14 @@ def run_local(
                         message = statuses.get_nowait()
                     if time.monotonic() >= next_line:
                         next_line += progress_interval
-                        progress.own_rejections = runtime.rejections.total
                         line = progress.line()
                         if line:
                             print(line, flush=True)
                     for event in local.supervisor.poll():
                         print(f"{event.child} {event.what}: {event.detail}", flush=True)
                         progress.restarts = local.supervisor.restarts
+                    # Its own rejections (status messages it could not decode) and the restarts, for monitors.
+                    runtime.publish_status({"restarts": float(local.supervisor.restarts)})
                     if local.supervisor.finished("learner"):
                         runtime.publish_stop("done")
                         break
@@ -246,7 +247,6 @@ def run_local(
                 print("interrupted: stopping every service (each checkpoints as it stops)", flush=True)
                 runtime.publish_stop("interrupted by user")
                 code = 130
-            progress.own_rejections = runtime.rejections.total
             line = progress.line()
             if line:
                 print(line, flush=True)
