@@ -10,18 +10,32 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
 import os
 import re
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from dcrl.envs.tasks import TaskSpec, task_spec
 from dcrl.errors import ConfigError
 from dcrl.presets import merge_settings, preset_names, preset_settings
+from dcrl.settings import (
+    a_path,
+    any_number,
+    boolean,
+    check_fields,
+    from_plain,
+    inclusive,
+    integer_at_least,
+    number_above,
+    number_at_least,
+    number_or_one_of,
+    one_of,
+    setting,
+    strictly_between,
+    text_of,
+    to_plain,
+)
 
 
 class Strategy(enum.StrEnum):
@@ -47,30 +61,32 @@ class BandwidthRule(enum.StrEnum):
 
 @dataclass(frozen=True)
 class DDPGConfig:
-    hidden_size: int = 256
-    hidden_layers: int = 3
-    gamma: float = 0.98
-    polyak: float = 0.95
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    action_l2: float = 1.0
-    batch_size: int = 256
-    """Transitions per update from the replay buffer (HER-relabeled); augmented transitions come on top."""
-    clip_observation: float = 200.0
-    normalizer_clip: float = 5.0
-    normalizer_eps: float = 0.01
-    """Lower bound of the normalizers' standard deviation."""
-    target_update_interval: int = 40
-    """Updates between target-network updates (target <- polyak target + (1 - polyak) online): baselines applies
-    it once per cycle of 40 updates, the timing polyak 0.95 was tuned for; 1 updates after every step."""
+    hidden_size: int = setting(256, "Units in each hidden layer of the actor and the critic.", integer_at_least(1))
+    hidden_layers: int = setting(3, "Hidden layers of the actor and the critic.", integer_at_least(1))
+    gamma: float = setting(0.98, "Discount factor.", strictly_between(0.0, 1.0))
+    polyak: float = setting(
+        0.95, "Target networks keep this share of themselves at each target update.", inclusive(0.0, 1.0)
+    )
+    actor_lr: float = setting(1e-3, "Adam learning rate of the actor.", number_above(0))
+    critic_lr: float = setting(1e-3, "Adam learning rate of the critic.", number_above(0))
+    action_l2: float = setting(1.0, "L2 penalty on the actor's actions.", number_at_least(0))
+    batch_size: int = setting(256, "HER-relabeled replay transitions per update.", integer_at_least(1))
+    """Augmented transitions (curriculum.augmented_transitions) come on top."""
+    clip_observation: float = setting(200.0, "Raw observations and goals are clipped to +- this.", number_above(0))
+    normalizer_clip: float = setting(5.0, "Normalized inputs are clipped to +- this.", number_above(0))
+    normalizer_eps: float = setting(0.01, "Lower bound of the normalizers' standard deviation.", number_above(0))
+    target_update_interval: int = setting(40, "Updates between target-network updates.", integer_at_least(1))
+    """baselines applies target <- polyak target + (1 - polyak) online once per cycle of 40 updates, the timing
+    polyak 0.95 was tuned for; 1 updates after every step."""
 
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    capacity: int = 1_000_000
-    """Transitions; whole old episodes are overwritten when it is full."""
-    her_k: int = 4
-    """HER future strategy ratio: a transition is relabeled with probability 1 - 1 / (1 + k) (0.8 for k = 4)."""
+    capacity: int = setting(1_000_000, "Replay transitions; whole old episodes go first.", integer_at_least(1))
+    """RunConfig.validate also asks for at least one whole episode of the task."""
+    her_k: int = setting(
+        4, "HER future ratio k: relabel with probability 1 - 1/(1 + k).", integer_at_least(0, " (0 turns HER off)")
+    )
 
     @property
     def relabel_probability(self) -> float:
@@ -79,92 +95,124 @@ class ReplayConfig:
 
 @dataclass(frozen=True)
 class CurriculumConfig:
-    strategy: Strategy = Strategy.DCRL
-    ranking: Ranking = Ranking.ENTROPY
-    alpha: float | None = None
-    """Explore ratio of epsilon = alpha * exp(-2 p_s); None takes the task's default (0.2 FetchSlide, else 0.5)."""
-    achieved_buffer_size: int = 1000
-    desired_buffer_size: int = 1000
-    selected_goals: int = 256
-    """|B_ag|: achieved goals drawn by Eq. 4."""
-    augmented_goals: int = 128
-    """|B_aug|: goals drawn within radius Delta of members of B_ag."""
-    exploration_goals: int = 100
-    """Top-ranked goals of B_ag u B_aug kept as exploration goals."""
-    augmentation_radius: float = 0.03
-    """Delta (metres); must not exceed the task's success threshold delta."""
-    bandwidth: float | BandwidthRule = BandwidthRule.SCOTT
-    """Gaussian KDE bandwidth on z-scored goals: a number > 0, or a rule of thumb (`BandwidthRule`) resolved at each
-    refit from the number of goals and the dimensions they spread over. Scott's rule (0.25-0.32 for 1000 goals on
-    a table) ranks the edge of the desired distribution first; 0.1 is so narrow that KDE noise ranks interior goals
-    alongside it (benchmarks/ranking_bandwidth.py, docs/results.md)."""
-    refit_every_episodes: int = 20
-    test_success_window: int = 160
-    """Test episodes p_s is measured on for epsilon (Section IV.C): the latest this many, across test results. 160
-    is the paper's test episodes per epoch: one epoch of the paper preset, 16 epochs of 10 (TestSuccessWindow in
-    services/curriculum/success.py says why)."""
-    achieved_goals_per_episode: int = 10
-    """Evenly spaced achieved goals of each episode (first and last included) added to the achieved-goal buffer,
-    so that its 1000 goals span about 100 episodes instead of the last 20 (services/curriculum/strategy.py)."""
-    augmented_transitions: int = 128
-    """Transitions per update relabeled with goals from B_ag u B_aug (transition augmentation)."""
-    goal_exploration: bool = True
-    """Ablation switch GE: replace the task's goal by an exploration goal with probability epsilon."""
-    goal_augmentation: bool = True
-    """Ablation switch GA: add B_aug to B_ag."""
-    transition_augmentation: bool = True
-    """Ablation switch TA: add augmented transitions to each update batch."""
+    strategy: Strategy = setting(Strategy.DCRL, "dcrl: the paper's curriculum; her: none.", one_of(Strategy))
+    ranking: Ranking = setting(Ranking.ENTROPY, "entropy (Ours_E, Eq. 6) or density (Ours_D, Eq. 5).", one_of(Ranking))
+    alpha: float | None = setting(
+        None,
+        "Explore ratio of epsilon = alpha exp(-2 p_s).",
+        strictly_between(0.0, 1.0),
+        unset="the task's (0.2 FetchSlide, else 0.5)",
+    )
+    achieved_buffer_size: int = setting(1000, "Achieved goals the curriculum keeps.", integer_at_least(1))
+    desired_buffer_size: int = setting(1000, "Desired goals the curriculum keeps.", integer_at_least(1))
+    selected_goals: int = setting(256, "|B_ag|: achieved goals drawn by Eq. 4.", integer_at_least(1))
+    augmented_goals: int = setting(128, "|B_aug|: goals drawn within Delta of members of B_ag.", integer_at_least(1))
+    exploration_goals: int = setting(
+        100, "Top-ranked goals of B_ag u B_aug kept as exploration goals.", integer_at_least(1)
+    )
+    augmentation_radius: float = setting(
+        0.03,
+        "Delta (metres) of goal and transition augmentation.",
+        any_number("0 <= Delta <= delta, the task's success threshold (Section IV.E)"),
+    )
+    bandwidth: float | BandwidthRule = setting(
+        BandwidthRule.SCOTT,
+        "Gaussian KDE bandwidth on z-scored goals, or a rule of thumb.",
+        number_or_one_of(BandwidthRule),
+    )
+    """A rule is resolved at each refit from the number of goals and the dimensions they spread over. Scott's rule
+    (0.25-0.32 for 1000 goals on a table) ranks the edge of the desired distribution first; 0.1 is so narrow that KDE
+    noise ranks interior goals alongside it (benchmarks/ranking_bandwidth.py, docs/results.md)."""
+    refit_every_episodes: int = setting(20, "Episodes between refits of the density models.", integer_at_least(1))
+    test_success_window: int = setting(160, "Latest test episodes p_s of epsilon is measured on.", integer_at_least(1))
+    """160 is the paper's test episodes per epoch: one epoch of the paper preset, 16 epochs of 10
+    (TestSuccessWindow in services/curriculum/success.py says why)."""
+    achieved_goals_per_episode: int = setting(
+        10, "Evenly spaced achieved goals of each episode added to the buffer.", integer_at_least(1)
+    )
+    """First and last included, so that the 1000 goals span about 100 episodes instead of the last 20
+    (services/curriculum/strategy.py)."""
+    augmented_transitions: int = setting(
+        128, "Transitions per update relabeled with goals of B_ag u B_aug.", integer_at_least(1)
+    )
+    goal_exploration: bool = setting(True, "Ablation GE: pursue exploration goals with probability epsilon.", boolean())
+    goal_augmentation: bool = setting(True, "Ablation GA: add B_aug to B_ag.", boolean())
+    transition_augmentation: bool = setting(True, "Ablation TA: add augmented transitions to each update.", boolean())
 
 
 @dataclass(frozen=True)
 class ActorConfig:
-    n_actors: int = 2
-    noise_scale: float = 0.2
-    """Gaussian action noise (fraction of the action range) while training."""
-    random_action_probability: float = 0.3
+    n_actors: int = setting(2, "Rollout actor processes of dcrl train.", integer_at_least(1))
+    noise_scale: float = setting(
+        0.2, "Gaussian action noise (share of the action range) while training.", inclusive(0.0, 1.0)
+    )
+    random_action_probability: float = setting(
+        0.3, "Probability of a uniformly random action while training.", inclusive(0.0, 1.0)
+    )
 
 
 @dataclass(frozen=True)
 class ScheduleConfig:
-    total_env_steps: int = 200_000
-    samples_per_insert: float = 102.4
-    """Replay samples drawn per transition inserted: the paper's 40 updates x 256 per 2 x 50 env steps per worker."""
-    min_replay_transitions: int = 100
-    """The learner waits for this many transitions before its first update."""
-    eval_every_env_steps: int = 5000
-    """An "epoch": test success of the deterministic policy on the task's own goals after this many env steps."""
-    eval_episodes: int = 10
-    broadcast_every_updates: int = 40
-    """The learner publishes new weights every this many updates."""
-    checkpoint_every_env_steps: int = 50_000
-    stall_after_seconds: float = 120.0
-    """No env step inserted for this long (and the run not done) is a stall: reported in status, progress and the
-    learner's log until episodes flow again."""
-    stop_at_test_success: float | None = None
-    """End the run early at the first epoch whose test success reaches this (None: run the whole budget)."""
+    total_env_steps: int = setting(200_000, "Env-step budget of the run.", integer_at_least(1), flag="--steps")
+    samples_per_insert: float = setting(102.4, "Replay samples drawn per inserted transition.", number_above(0))
+    """The paper's 40 updates x 256 per 2 x 50 env steps per worker."""
+    min_replay_transitions: int = setting(
+        100, "Transitions the learner waits for before its first update.", integer_at_least(1)
+    )
+    eval_every_env_steps: int = setting(
+        5000, "Env steps per epoch: one test of the deterministic policy.", integer_at_least(1), flag="--eval-every"
+    )
+    eval_episodes: int = setting(10, "Test episodes per epoch.", integer_at_least(1))
+    broadcast_every_updates: int = setting(40, "Updates between weight broadcasts.", integer_at_least(1))
+    checkpoint_every_env_steps: int = setting(50_000, "Env steps between checkpoints.", integer_at_least(1))
+    stall_after_seconds: float = setting(
+        120.0, "Seconds without an inserted env step that count as a stall.", number_above(0)
+    )
+    """A stall is reported in status, progress and the learner's log until episodes flow again."""
+    stop_at_test_success: float | None = setting(
+        None,
+        "End the run at the first epoch whose test success reaches this.",
+        inclusive(0.0, 1.0),
+        unset="the whole budget",
+    )
+
+
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    env_id: str = "FetchPush-v4"
-    seed: int = 0
+    env_id: str = setting(
+        "FetchPush-v4",
+        "Task id; `dcrl envs` lists them.",
+        text_of("a task id (`dcrl envs` lists them)", bool),
+        flag="--env",
+    )
+    seed: int = setting(0, "Seed of every random stream of the run.", integer_at_least(0))
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
-    run_dir: Path | None = None
-    """Where the run folder goes; None means runs/<env>-<strategy>-s<seed>-<time>."""
-    preset: str = "single-worker"
-    """The shipped schedule (dcrl/presets/<name>.toml) these settings started from; the defaults above are
-    `single-worker`. `RunConfig.from_preset` and `dcrl train --preset` layer a preset's settings and record its name."""
-    torch_threads: int | None = None
-    """The learner's intra-op torch threads; None (the default) picks them from the cores this process may use:
-    all of them in a serial run, else those the actor processes leave (cores - n_actors, at least 1).
-    `resolved` writes the number into config.json."""
-    device: str = "auto"
-    """Where the learner trains: cpu, cuda (cuda:N), or auto (cuda when torch sees a GPU, else cpu), resolved into
-    config.json as the concrete device. Actors always act on the CPU."""
+    run_dir: Path | None = setting(None, "Run folder.", a_path(), unset="runs/<env>-<strategy>-s<seed>-<time>")
+    preset: str = setting(
+        "single-worker",
+        "Training schedule, a file in dcrl/presets/.",
+        text_of(", ".join(preset_names()), lambda name: name in preset_names()),
+    )
+    """The shipped schedule these settings started from; the defaults above are `single-worker`, and the command
+    line's is `DEFAULT_PRESET`. `RunConfig.from_preset` layers a preset's settings and records its name."""
+    torch_threads: int | None = setting(
+        None, "The learner's intra-op torch threads.", integer_at_least(1), unset="automatic"
+    )
+    """Automatic picks them from the cores this process may use: all of them in a serial run, else those the actor
+    processes leave (cores - n_actors, at least 1). `resolved` writes the number into config.json."""
+    device: str = setting(
+        "auto",
+        "Where the learner trains; actors always act on the CPU.",
+        text_of("auto, cpu, cuda (or cuda:N for GPU N)", lambda device: _DEVICE.fullmatch(device) is not None),
+    )
+    """auto is cuda when torch sees a GPU, else cpu; `resolved` writes the concrete device into config.json."""
 
     @classmethod
     def from_preset(cls, name: str, settings: dict[str, Any] | None = None) -> RunConfig:
@@ -220,77 +268,28 @@ class RunConfig:
                 raise ConfigError(f"device = {self.device!r}; this machine has {have}; allowed: auto, cpu")
 
     def validate(self) -> None:
+        """Refuse any value its declaration does not admit, then what the task rules out."""
+        check_fields(self)
         spec = self.task  # raises ConfigError naming the known ids
-        ddpg, replay, cur, actor, sched = self.ddpg, self.replay, self.curriculum, self.actor, self.schedule
-        _positive_int("ddpg.batch_size", ddpg.batch_size)
-        _positive_int("ddpg.hidden_size", ddpg.hidden_size)
-        _positive_int("ddpg.hidden_layers", ddpg.hidden_layers)
-        _positive_int("ddpg.target_update_interval", ddpg.target_update_interval)
-        _open_interval("ddpg.gamma", ddpg.gamma, 0.0, 1.0)
-        _closed_interval("ddpg.polyak", ddpg.polyak, 0.0, 1.0)
-        _positive("ddpg.actor_lr", ddpg.actor_lr)
-        _positive("ddpg.critic_lr", ddpg.critic_lr)
-        _non_negative("ddpg.action_l2", ddpg.action_l2)
-        _positive("ddpg.clip_observation", ddpg.clip_observation)
-        _positive("ddpg.normalizer_clip", ddpg.normalizer_clip)
-        _positive("ddpg.normalizer_eps", ddpg.normalizer_eps)
-        _positive_int("replay.capacity", replay.capacity)
-        if replay.capacity < spec.max_episode_steps:
+        if self.replay.capacity < spec.max_episode_steps:
             raise ConfigError(
-                f"replay.capacity = {replay.capacity} holds less than one episode; "
+                f"replay.capacity = {self.replay.capacity} holds less than one episode; "
                 f"allowed: at least {spec.max_episode_steps} transitions for {spec.env_id}"
             )
-        if replay.her_k < 0:
-            raise ConfigError(f"replay.her_k = {replay.her_k}; allowed: an integer >= 0 (0 turns HER off)")
-        if cur.alpha is not None:
-            _open_interval("curriculum.alpha", cur.alpha, 0.0, 1.0)
-        _positive_int("curriculum.achieved_buffer_size", cur.achieved_buffer_size)
-        _positive_int("curriculum.desired_buffer_size", cur.desired_buffer_size)
-        _positive_int("curriculum.selected_goals", cur.selected_goals)
-        _positive_int("curriculum.augmented_goals", cur.augmented_goals)
-        _positive_int("curriculum.exploration_goals", cur.exploration_goals)
-        _positive_int("curriculum.refit_every_episodes", cur.refit_every_episodes)
-        _positive_int("curriculum.test_success_window", cur.test_success_window)
-        _positive_int("curriculum.achieved_goals_per_episode", cur.achieved_goals_per_episode)
-        _positive_int("curriculum.augmented_transitions", cur.augmented_transitions)
-        _bandwidth("curriculum.bandwidth", cur.bandwidth)
-        if not (math.isfinite(cur.augmentation_radius) and 0.0 <= cur.augmentation_radius <= spec.distance_threshold):
+        radius = self.curriculum.augmentation_radius
+        if not 0.0 <= radius <= spec.distance_threshold:
             raise ConfigError(
-                f"curriculum.augmentation_radius = {cur.augmentation_radius}; allowed: 0 <= Delta <= delta = "
+                f"curriculum.augmentation_radius = {radius}; allowed: 0 <= Delta <= delta = "
                 f"{spec.distance_threshold} m, the success threshold of {spec.env_id} (Section IV.E)"
             )
-        _positive_int("actor.n_actors", actor.n_actors)
-        _closed_interval("actor.noise_scale", actor.noise_scale, 0.0, 1.0)
-        _closed_interval("actor.random_action_probability", actor.random_action_probability, 0.0, 1.0)
-        _positive_int("schedule.total_env_steps", sched.total_env_steps)
-        _positive("schedule.samples_per_insert", sched.samples_per_insert)
-        _positive_int("schedule.min_replay_transitions", sched.min_replay_transitions)
-        _positive_int("schedule.eval_every_env_steps", sched.eval_every_env_steps)
-        _positive_int("schedule.eval_episodes", sched.eval_episodes)
-        _positive_int("schedule.broadcast_every_updates", sched.broadcast_every_updates)
-        _positive_int("schedule.checkpoint_every_env_steps", sched.checkpoint_every_env_steps)
-        _positive("schedule.stall_after_seconds", sched.stall_after_seconds)
-        if sched.stop_at_test_success is not None:
-            _closed_interval("schedule.stop_at_test_success", sched.stop_at_test_success, 0.0, 1.0)
-        if self.torch_threads is not None and (
-            isinstance(self.torch_threads, bool) or not isinstance(self.torch_threads, int) or self.torch_threads <= 0
-        ):
-            raise ConfigError(
-                f"torch_threads = {self.torch_threads!r}; allowed: an integer > 0, or leave it out for automatic"
-            )
-        if re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device) is None:
-            raise ConfigError(f"device = {self.device!r}; allowed: auto, cpu, cuda (or cuda:N for GPU N)")
-        if self.preset not in preset_names():
-            raise ConfigError(f"preset = {self.preset!r}; allowed: {', '.join(preset_names())}")
-        if self.seed < 0:
-            raise ConfigError(f"seed = {self.seed}; allowed: an integer >= 0")
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_plain(self)
+        return to_plain(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
-        return _from_plain(cls, data, "")
+        """A config from config.json's layout; unknown keys and values their declarations refuse are errors."""
+        return from_plain(cls, data)
 
 
 def _resolve_device(device: str) -> str:
@@ -300,95 +299,3 @@ def _resolve_device(device: str) -> str:
     import torch  # here, not at the top: the launcher and the config tools need no torch until a learner does
 
     return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def _positive_int(name: str, value: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ConfigError(f"{name} = {value!r}; allowed: an integer > 0")
-
-
-def _positive(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name} = {value!r}; allowed: a finite number > 0")
-
-
-def _bandwidth(name: str, value: float | BandwidthRule) -> None:
-    allowed = f"a finite number > 0 or one of {', '.join(repr(r.value) for r in BandwidthRule)}"
-    if isinstance(value, str):
-        if value not in set(BandwidthRule):
-            raise ConfigError(f"{name} = {value!r}; allowed: {allowed}")
-    elif isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name} = {value!r}; allowed: {allowed}")
-
-
-def _non_negative(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value >= 0):
-        raise ConfigError(f"{name} = {value!r}; allowed: a finite number >= 0")
-
-
-def _open_interval(name: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low < value < high):
-        raise ConfigError(f"{name} = {value!r}; allowed: strictly between {low} and {high}")
-
-
-def _closed_interval(name: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ConfigError(f"{name} = {value!r}; allowed: {low} to {high} inclusive")
-
-
-def _to_plain(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, enum.Enum):
-        return value.value
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-T = TypeVar("T")
-
-
-def _from_plain(cls: type[T], data: Any, where: str) -> T:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where or 'config'} must be a table of settings, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        place = where.rstrip(".") or "the top level"
-        raise ConfigError(f"unknown setting {where}{unknown[0]!r}; allowed in {place}: {', '.join(sorted(fields))}")
-    hints = typing.get_type_hints(cls)
-    values = {name: _coerce(hints[name], raw, f"{where}{name}") for name, raw in data.items()}
-    return cls(**values)
-
-
-def _coerce(hint: Any, raw: Any, name: str) -> Any:
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        options = [a for a in typing.get_args(hint) if a is not type(None)]
-        enums = [a for a in options if isinstance(a, type) and issubclass(a, enum.Enum)]
-        if isinstance(raw, str) and enums and len(options) > 1:
-            # A name (such as a bandwidth rule) goes to the union's enum, a number to its number type.
-            try:
-                return enums[0](raw)
-            except ValueError:
-                others = " or ".join(a.__name__ for a in options if a not in enums)
-                values = ", ".join(repr(m.value) for m in enums[0])
-                raise ConfigError(f"{name} = {raw!r}; allowed: a {others} or one of {values}") from None
-        return None if raw is None else _coerce(options[0], raw, name)
-    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-        return _from_plain(hint, raw, name + ".")
-    if isinstance(hint, type) and issubclass(hint, enum.Enum):
-        try:
-            return hint(raw)
-        except ValueError:
-            raise ConfigError(f"{name} = {raw!r}; allowed: {', '.join(m.value for m in hint)}") from None
-    if hint is Path:
-        if not isinstance(raw, str | Path) or not str(raw):
-            raise ConfigError(f"{name} = {raw!r}; allowed: a path, as a non-empty string")
-        return Path(raw)
-    if hint is float and isinstance(raw, int) and not isinstance(raw, bool):
-        return float(raw)
-    if hint in (int, float, bool, str) and not (isinstance(raw, hint) and not (hint is int and isinstance(raw, bool))):
-        raise ConfigError(f"{name} = {raw!r}; allowed: a value of type {hint.__name__}")
-    return raw

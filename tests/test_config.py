@@ -70,7 +70,7 @@ def test_unknown_setting_is_refused_with_the_allowed_ones():
 
 
 def test_wrong_type_is_refused():
-    with pytest.raises(ConfigError, match=r"seed = 'one'; allowed: a value of type int"):
+    with pytest.raises(ConfigError, match=r"seed = 'one'; allowed: an integer >= 0"):
         RunConfig.from_dict({"seed": "one"})
 
 
@@ -78,7 +78,9 @@ def test_wrong_type_is_refused():
 def test_a_path_setting_that_is_not_a_path_string_is_refused_cleanly(tmp_path, value):
     path = tmp_path / "run.toml"
     path.write_text(f"run_dir = {value}\n")
-    with pytest.raises(ConfigError, match=r"^run_dir = .*; allowed: a path, as a non-empty string$"):
+    with pytest.raises(
+        ConfigError, match=r"^run_dir = .*; allowed: a path, as a non-empty string, or leave it out for runs/.*$"
+    ):
         build_config(path, {})
     result = CliRunner().invoke(app, ["train", "--serial", "--config", str(path)])
     assert result.exit_code == 2 and result.exception is not None and isinstance(result.exception, SystemExit)
