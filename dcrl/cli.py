@@ -1,7 +1,9 @@
 """The `dcrl` command line: `dcrl train`, the services, `dcrl envs`.
 
-Settings come from, in rising precedence: the defaults of `RunConfig`, a `--config` file (TOML or JSON, the layout of
-`config.json` in a run folder), then the flags. Every bad value is refused before anything starts.
+Settings come from, in rising precedence: the defaults of `RunConfig`, a preset, a `--config` file (TOML or JSON, the
+layout of `config.json` in a run folder), then the flags. Every command that takes a config (`train`, `learner`,
+`curriculum`, `actor`) has a flag for every setting, made from the setting's declaration (dcrl/settings.py) by
+`ConfigCommand`. Every bad value is refused before anything starts.
 """
 
 from __future__ import annotations
@@ -15,11 +17,16 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from typer._click.core import Context as ClickContext  # typer vendors click: its Command's methods take this
+from typer.core import TyperCommand, TyperOption
+from typer.main import _get_param
+from typer.models import ParamMeta
 
-from dcrl.config import Ranking, RunConfig, Strategy
+from dcrl.config import RunConfig, shown_defaults
 from dcrl.errors import ConfigError
 from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names
 from dcrl.runs import EpochMetrics
+from dcrl.settings import DeclaredSetting, declared_settings, to_plain
 
 app = typer.Typer(
     add_completion=False,
@@ -30,8 +37,83 @@ app = typer.Typer(
 ConfigFile = Annotated[
     Path | None, typer.Option("--config", help="TOML or JSON file of settings (layout of a run's config.json).")
 ]
-EnvOption = Annotated[str | None, typer.Option("--env", help="Task id; `dcrl envs` lists them.")]
-SeedOption = Annotated[int | None, typer.Option("--seed", help="Seed of every random stream of the run.")]
+
+
+def setting_option(entry: DeclaredSetting, default: str) -> TyperOption:
+    """The flag of one setting, built by typer from a parameter as if it were written in a command's signature.
+
+    Its default is None (not given), so only the flags a user gives override the preset and the --config file;
+    the help shows the default the command line really starts from. `_get_param` is typer's own conversion of a
+    parameter into its option, the one public commands go through; no public API takes a parameter list that is
+    only known at run time.
+    """
+    allowed = entry.declaration.allowed
+    flag = entry.flag
+    declarations = [f"{flag}/--no-{flag.removeprefix('--')}"] if allowed.flag_type is bool else [flag]
+    option = typer.Option(
+        None,
+        *declarations,
+        help=f"{entry.declaration.help} Allowed: {entry.declaration.words}. Default: {default}.",
+        show_default=False,
+        rich_help_panel="Settings (config.json: " + (entry.section or "top level") + ")",
+    )
+    built = _get_param(ParamMeta(name=option_name(entry), default=option, annotation=allowed.flag_type | None))
+    assert isinstance(built, TyperOption)  # a typer.Option default makes an option, never an argument
+    return built
+
+
+def option_name(entry: DeclaredSetting) -> str:
+    """The name a flag's value has among a command's parameters: unique, and unlike any command's own."""
+    return "setting__" + entry.name.replace(".", "__")
+
+
+SETTINGS = list(declared_settings(RunConfig))
+_SHOWN_DEFAULTS = shown_defaults()
+SETTING_OPTIONS = [setting_option(entry, _SHOWN_DEFAULTS[entry.name]) for entry in SETTINGS]
+
+GivenSettings = dict[str, tuple[DeclaredSetting, Any]]
+"""The settings a command line gave, by name (`curriculum.alpha`): each with its declaration and plain value."""
+
+
+class ConfigCommand(TyperCommand):
+    """A command that takes a config: typer's command, plus one flag per setting.
+
+    The flags are parsed and shown in --help like the command's own options; before the command runs, their values
+    move out of its parameters into `given_settings(ctx)`, so a command's signature holds only its own options.
+    """
+
+    def get_params(self, ctx: ClickContext) -> list[Any]:
+        params = super().get_params(ctx)
+        own = len(self.params)  # then click's --help, which stays last
+        return [*params[:own], *SETTING_OPTIONS, *params[own:]]
+
+    def invoke(self, ctx: ClickContext) -> Any:
+        given: GivenSettings = {}
+        for entry in SETTINGS:
+            value = ctx.params.pop(option_name(entry))
+            if value is not None:
+                given[entry.name] = (entry, to_plain(value))
+        ctx.meta[GIVEN_SETTINGS] = given
+        return super().invoke(ctx)
+
+
+GIVEN_SETTINGS = "dcrl.given_settings"
+
+
+def given_settings(ctx: typer.Context) -> GivenSettings:
+    given: GivenSettings = ctx.meta[GIVEN_SETTINGS]
+    return given
+
+
+def as_overrides(given: GivenSettings) -> dict[str, Any]:
+    """The given settings in config.json's layout, to merge on top of the preset and the --config file."""
+    overrides: dict[str, Any] = {}
+    for entry, value in given.values():
+        if entry.section:
+            overrides.setdefault(entry.section, {})[entry.key] = value
+        else:
+            overrides[entry.key] = value
+    return overrides
 
 
 def load_config_file(path: Path) -> dict[str, Any]:
@@ -82,32 +164,11 @@ def format_progress(metrics: EpochMetrics) -> str:
     )
 
 
-@app.command()
+@app.command(cls=ConfigCommand)
 def train(
+    ctx: typer.Context,
     config_file: ConfigFile = None,
-    env: EnvOption = None,
-    seed: SeedOption = None,
-    steps: Annotated[int | None, typer.Option("--steps", help="Env-step budget of the run.")] = None,
-    strategy: Annotated[Strategy | None, typer.Option(help="dcrl: the paper's curriculum; her: none.")] = None,
-    ranking: Annotated[Ranking | None, typer.Option(help="entropy (Ours_E, Eq. 6) or density (Ours_D, Eq. 5).")] = None,
-    alpha: Annotated[float | None, typer.Option(help="Explore ratio in (0, 1); default 0.2 Slide, 0.5 others.")] = None,
-    n_actors: Annotated[int | None, typer.Option("--n-actors", help="Rollout actors.")] = None,
-    goal_exploration: Annotated[bool | None, typer.Option(help="Ablation GE: exploration goals.")] = None,
-    goal_augmentation: Annotated[bool | None, typer.Option(help="Ablation GA: B_aug.")] = None,
-    transition_augmentation: Annotated[bool | None, typer.Option(help="Ablation TA: augmented transitions.")] = None,
-    eval_every: Annotated[int | None, typer.Option("--eval-every", help="Env steps per epoch.")] = None,
-    eval_episodes: Annotated[int | None, typer.Option("--eval-episodes", help="Test episodes per epoch.")] = None,
-    samples_per_insert: Annotated[float | None, typer.Option(help="Replay samples per inserted transition.")] = None,
-    batch_size: Annotated[int | None, typer.Option(help="Replay transitions per update.")] = None,
-    run_dir: Annotated[Path | None, typer.Option(help="Run folder; default under runs/.")] = None,
     serial: Annotated[bool, typer.Option("--serial", help="All components in one process, no Zenoh.")] = False,
-    device: Annotated[str | None, typer.Option(help="Learner's device: auto, cpu or cuda [default: auto].")] = None,
-    preset: Annotated[
-        str | None,
-        typer.Option(
-            help=f"Training schedule, a file in dcrl/presets/: paper or single-worker [default: {DEFAULT_PRESET}]."
-        ),
-    ] = None,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -117,19 +178,19 @@ def train(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run already in --run-dir.")] = False,
 ) -> None:
     """Train on this machine: curriculum, learner and actors, with live progress and a run folder."""
+    given = given_settings(ctx)
     if resume is not None:
-        given = {
-            name: value
-            for name, value in locals().items()
-            if name not in ("resume", "steps", "serial", "device") and value is not None and value is not False
-        }
-        if given:
+        refused = [entry.flag for name, (entry, _) in given.items() if name not in RESUME_MAY_CHANGE]
+        if config_file is not None:
+            refused.append("--config")
+        if overwrite:
+            refused.append("--overwrite")
+        if refused:
             raise fail(
-                "--resume continues a run with its own config.json; it takes only --steps and --device, "
-                f"not {sorted(given)}"
+                f"--resume continues a run with its own config.json; it takes only --steps and --device, not {refused}"
             )
         try:
-            config = resumed_config(resume, steps, device)
+            config = resumed_config(resume, as_overrides(given))
         except ConfigError as error:
             raise fail(str(error)) from None
         if serial:
@@ -143,33 +204,7 @@ def train(
             raise fail(str(error)) from None
         raise typer.Exit(code=code)
     try:
-        config = build_config(
-            config_file,
-            {
-                "env_id": env,
-                "seed": seed,
-                "run_dir": str(run_dir) if run_dir is not None else None,
-                "device": device,
-                "curriculum": {
-                    "strategy": strategy.value if strategy is not None else None,
-                    "ranking": ranking.value if ranking is not None else None,
-                    "alpha": alpha,
-                    "goal_exploration": goal_exploration,
-                    "goal_augmentation": goal_augmentation,
-                    "transition_augmentation": transition_augmentation,
-                },
-                "actor": {"n_actors": n_actors},
-                "ddpg": {"batch_size": batch_size},
-                "schedule": {
-                    "total_env_steps": steps,
-                    "eval_every_env_steps": eval_every,
-                    "eval_episodes": eval_episodes,
-                    "samples_per_insert": samples_per_insert,
-                },
-            },
-            preset=preset,
-            actors_share_machine=not serial,
-        )
+        config = build_config(config_file, as_overrides(given), actors_share_machine=not serial)
         config.check_device()  # all of this run's services start on this machine, the learner among them
     except ConfigError as error:
         raise fail(str(error)) from None
@@ -189,19 +224,18 @@ def train(
         raise typer.Exit(code=code)
 
 
-def resumed_config(run_dir: Path, steps: int | None, device: str | None = None) -> RunConfig:
-    """The config of the run in `run_dir`, with a new step budget and a new device if they are given.
+RESUME_MAY_CHANGE = ("schedule.total_env_steps", "device")
+"""What --resume takes on top of the run's own config.json: a further step budget, and the learner's device
+(checkpoints hold host tensors, so a run started on a GPU continues on a CPU)."""
 
-    The device may change (a run started on a GPU continues on a CPU): checkpoints hold host tensors.
-    """
+
+def resumed_config(run_dir: Path, overrides: dict[str, Any]) -> RunConfig:
+    """The config of the run in `run_dir`, with `overrides` (config.json's layout, `RESUME_MAY_CHANGE`) on top."""
     from dcrl.runs import load_run_config
 
-    config = dataclasses.replace(load_run_config(run_dir), run_dir=run_dir)
-    if steps is not None:
-        config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, total_env_steps=steps))
-    if device is not None:
-        config = dataclasses.replace(config, device=device)
-    return config.resolved()
+    data = merge_settings(load_run_config(run_dir).to_dict(), overrides)
+    data["run_dir"] = str(run_dir)
+    return RunConfig.from_dict(data).resolved()
 
 
 def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False) -> None:
@@ -340,8 +374,7 @@ def session_config(
 
 def service_setup(
     config_file: Path | None,
-    env: str | None,
-    seed: int | None,
+    given: GivenSettings,
     run: str,
     mode: str | None,
     connect: list[str] | None,
@@ -357,11 +390,12 @@ def service_setup(
     from dcrl.services.runtime import configure_logging
 
     if resume_dir is not None:
-        if env is not None or seed is not None:
-            raise fail("--resume continues the run with its own config.json: leave out --env and --seed")
+        changed = [entry.flag for name, (entry, _) in given.items() if name != "run_dir"]
+        if changed:
+            raise fail(f"--resume continues the run with its own config.json: leave out {', '.join(changed)}")
         config_file = config_file or resume_dir / "config.json"
     try:
-        config = build_config(config_file, {"env_id": env, "seed": seed})
+        config = build_config(config_file, as_overrides(given))
         keys = Keys(run)
         session = session_config(mode, connect, listen, zenoh_config, port)
         client = json.loads(build_zenoh_config(session).get_json("mode")) == "client"
@@ -377,13 +411,16 @@ def service_setup(
     return config, keys, session
 
 
-@app.command()
+def given_run_dir(given: GivenSettings) -> Path | None:
+    """The --run-dir flag: where a service keeps its checkpoint, and the folder --resume and --continue read."""
+    return Path(given["run_dir"][1]) if "run_dir" in given else None
+
+
+@app.command(cls=ConfigCommand)
 def learner(
+    ctx: typer.Context,
     config_file: ConfigFile = None,
-    env: EnvOption = None,
-    seed: SeedOption = None,
     run: RunName = "default",
-    run_dir: Annotated[Path | None, typer.Option(help="Run folder for metrics and checkpoints.")] = None,
     mode: ModeOption = None,
     connect: ConnectOption = None,
     listen: ListenOption = None,
@@ -400,9 +437,11 @@ def learner(
     from dcrl.services.learner.service import run_learner
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
+    given = given_settings(ctx)
+    run_dir = given_run_dir(given)
     resume = resume_wanted(resume, continue_run, run_dir, LEARNER_CHECKPOINT)
     config, keys, session = service_setup(
-        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
+        config_file, given, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
     )
     path = run_dir or config.run_dir or default_run_dir(config)
     state = None
@@ -427,11 +466,10 @@ def learner(
         folder.close()
 
 
-@app.command()
+@app.command(cls=ConfigCommand)
 def curriculum(
+    ctx: typer.Context,
     config_file: ConfigFile = None,
-    env: EnvOption = None,
-    seed: SeedOption = None,
     run: RunName = "default",
     mode: ModeOption = None,
     connect: ConnectOption = None,
@@ -439,33 +477,35 @@ def curriculum(
     zenoh_config: ZenohConfigOption = None,
     port: PortOption = 7447,
     log_level: LogLevel = "info",
-    run_dir: Annotated[Path | None, typer.Option(help="Run folder for the curriculum's checkpoint.")] = None,
     resume: ResumeServiceOption = False,
     continue_run: ContinueOption = False,
 ) -> None:
-    """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change."""
+    """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change.
+
+    It keeps a checkpoint only where --run-dir says (a run folder named by --config alone is the learner's)."""
     from dcrl.runs import CURRICULUM_CHECKPOINT
     from dcrl.services.curriculum.service import run_curriculum
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
+    given = given_settings(ctx)
+    run_dir = given_run_dir(given)
     resume = resume_wanted(resume, continue_run, run_dir, CURRICULUM_CHECKPOINT)
     config, keys, session = service_setup(
-        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
+        config_file, given, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
     )
     with ServiceRuntime("curriculum", "0", keys, session) as runtime:
         install_signal_handlers(runtime.request_stop)
         run_curriculum(config, runtime, run_dir, resume=resume)
 
 
-@app.command()
+@app.command(cls=ConfigCommand)
 def actor(
+    ctx: typer.Context,
     n: Annotated[int, typer.Option("--n", min=1, help="Rollout processes to start.")] = 1,
     first_id: Annotated[
         int | None, typer.Option("--first-id", min=0, help="Id (and seed stream) of the first; default random.")
     ] = None,
     config_file: ConfigFile = None,
-    env: EnvOption = None,
-    seed: SeedOption = None,
     run: RunName = "default",
     mode: ModeOption = None,
     connect: ConnectOption = None,
@@ -479,7 +519,7 @@ def actor(
     from dcrl.services.actor.service import random_actor_id, run_actor_group
 
     config, keys, session = service_setup(
-        config_file, env, seed, run, mode, connect, listen, zenoh_config, port, log_level
+        config_file, given_settings(ctx), run, mode, connect, listen, zenoh_config, port, log_level
     )
     start = first_id if first_id is not None else random_actor_id()
     raise typer.Exit(code=run_actor_group(config, session, keys.run, n, start, log_level))

@@ -18,12 +18,13 @@ from typing import Any
 
 from dcrl.envs.tasks import TaskSpec, task_spec
 from dcrl.errors import ConfigError
-from dcrl.presets import merge_settings, preset_names, preset_settings
+from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names, preset_settings
 from dcrl.settings import (
     a_path,
     any_number,
     boolean,
     check_fields,
+    declared_settings,
     from_plain,
     inclusive,
     integer_at_least,
@@ -32,6 +33,8 @@ from dcrl.settings import (
     number_or_one_of,
     one_of,
     setting,
+    settings_table,
+    shown_default,
     strictly_between,
     text_of,
     to_plain,
@@ -299,3 +302,33 @@ def _resolve_device(device: str) -> str:
     import torch  # here, not at the top: the launcher and the config tools need no torch until a learner does
 
     return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def shown_defaults() -> dict[str, str]:
+    """Each setting's default as --help and the README show it, by name: what each preset gives the default task.
+
+    Every command line starts from a preset (`DEFAULT_PRESET` unless --preset or the --config file names one), so a
+    preset's value is the default a user gets; FetchSlide's own alpha is in alpha's help.
+    """
+    presets = [DEFAULT_PRESET, *(name for name in preset_names() if name != DEFAULT_PRESET)]
+    plain = {name: RunConfig.from_preset(name).to_dict() for name in presets}
+    shown = {}
+    for entry in declared_settings(RunConfig):
+        if entry.name == "preset":
+            shown[entry.name] = DEFAULT_PRESET
+            continue
+        per_preset = {
+            name: values[entry.section][entry.key] if entry.section else values[entry.key]
+            for name, values in plain.items()
+        }
+        shown[entry.name] = shown_default(entry, per_preset)
+    return shown
+
+
+def readme_settings_table() -> str:
+    """The README's table of every setting (`python -m dcrl.config` prints it; tests/test_config.py compares)."""
+    return settings_table(list(declared_settings(RunConfig)), shown_defaults())
+
+
+if __name__ == "__main__":
+    print(readme_settings_table(), end="")

@@ -251,24 +251,28 @@ def to_plain(value: Any) -> Any:
     return value
 
 
-def shown_default(entry: DeclaredSetting, preset_values: dict[str, Any]) -> str:
-    """A setting's default as --help and the README show it: the built-in one, and each preset's where it differs."""
+def shown_default(entry: DeclaredSetting, per_preset: dict[str, Any]) -> str:
+    """A setting's default as --help and the README show it: its plain value under each preset (the command line's
+    default preset first), or one value where the presets agree."""
 
     def words(value: Any) -> str:
         if value is None:
-            return f"unset ({entry.declaration.unset})"
-        plain = to_plain(value)
-        return str(plain).lower() if isinstance(plain, bool) else str(plain)
+            return f"unset: {entry.declaration.unset}"
+        return str(value).lower() if isinstance(value, bool) else str(value)
 
-    shown = words(entry.default)
-    differing = {name: value for name, value in preset_values.items() if value != entry.default}
-    return shown + "".join(f"; preset {name}: {words(value)}" for name, value in differing.items())
+    if len({repr(value) for value in per_preset.values()}) == 1:
+        return words(next(iter(per_preset.values())))
+    return ", ".join(f"{words(value)} ({name})" for name, value in per_preset.items())
 
 
 def settings_table(entries: list[DeclaredSetting], defaults: dict[str, str]) -> str:
     """The README's table of settings (Markdown), one row per setting; `defaults` maps a name to its shown default."""
+
+    def cell(text: str) -> str:  # a | would end the cell, and <env> would read as an HTML tag
+        return text.replace("|", "\\|").replace("<", "&lt;")
+
     rows = ["| setting | flag | default | allowed | what it is |", "|---|---|---|---|---|"]
     for entry in entries:
         cells = (f"`{entry.name}`", f"`{entry.flag}`", defaults[entry.name], entry.declaration.words)
-        rows.append("| " + " | ".join((*cells, entry.declaration.help)).replace("\n", " ") + " |")
+        rows.append("| " + " | ".join(cell(text) for text in (*cells, entry.declaration.help)) + " |")
     return "\n".join(rows) + "\n"

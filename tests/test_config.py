@@ -7,10 +7,20 @@ import sys
 from pathlib import Path
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
-from dcrl.cli import app, build_config
-from dcrl.config import ActorConfig, CurriculumConfig, DDPGConfig, Ranking, RunConfig, Strategy
+from dcrl.cli import SETTINGS, app, build_config
+from dcrl.config import (
+    ActorConfig,
+    CurriculumConfig,
+    DDPGConfig,
+    Ranking,
+    RunConfig,
+    Strategy,
+    readme_settings_table,
+    shown_defaults,
+)
 from dcrl.errors import ConfigError
 from dcrl.launch import free_loopback_port
 
@@ -201,3 +211,71 @@ def test_the_dcrl_command_turns_a_session_failure_into_one_line(processes):
             lines = result.stderr.splitlines()
             assert len(lines) == 1 and lines[0].startswith("error: cannot open a zenoh session"), (case, lines)
     assert f"tcp/127.0.0.1:{port}: [127.0.0.1:{port}: Address already in use" in lines[0]
+
+
+CONFIG_COMMANDS = ("train", "learner", "curriculum", "actor")
+
+
+def options_of(command_name: str) -> dict[str, object]:
+    command = typer.main.get_command(app).commands[command_name]  # type: ignore[attr-defined]
+    context = command.make_context(command_name, [], resilient_parsing=True)
+    return {opt: param for param in command.get_params(context) for opt in (*param.opts, *param.secondary_opts)}
+
+
+def test_every_command_that_takes_a_config_takes_every_setting_of_train():
+    train_flags = {entry.flag for entry in SETTINGS}
+    assert {"--env", "--seed", "--steps", "--strategy", "--alpha", "--batch-size", "--no-goal-exploration"} <= set(
+        options_of("train")
+    )
+    for name in CONFIG_COMMANDS:
+        assert train_flags <= set(options_of(name)), name
+    assert len(train_flags) == len(SETTINGS)  # no two settings share a flag
+
+
+def test_a_service_takes_a_train_setting_and_refuses_its_bad_value():
+    result = CliRunner().invoke(app, ["learner", "--strategy", "her", "--alpha", "1.5"])
+    assert result.exit_code == 2 and "No such option" not in result.output, result.output
+    assert "error: curriculum.alpha = 1.5; allowed: strictly between 0.0 and 1.0" in result.output
+
+
+def test_flags_land_in_the_config_over_the_preset_and_the_file(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text('preset = "single-worker"\n[curriculum]\nbandwidth = 0.2\nalpha = 0.3\n')
+    flags = ["--config", str(path), "--ranking", "density", "--bandwidth", "0.25", "--no-goal-augmentation"]
+    result = CliRunner().invoke(app, ["train", "--serial", *flags, "--steps", "0"])  # parsed, merged, then refused
+    assert result.exit_code == 2 and "error: schedule.total_env_steps = 0" in result.output, result.output
+    config = build_config(path, {"curriculum": {"ranking": "density", "bandwidth": "0.25", "goal_augmentation": False}})
+    assert (config.preset, config.curriculum.alpha, config.curriculum.bandwidth) == ("single-worker", 0.3, 0.25)
+    assert config.curriculum.ranking is Ranking.DENSITY and not config.curriculum.goal_augmentation
+    assert build_config(path, {"preset": "paper"}).ddpg.batch_size == 4096  # the flag's preset over the file's
+
+
+@pytest.mark.parametrize("name", CONFIG_COMMANDS)
+def test_help_shows_each_setting_with_its_default(name):
+    result = CliRunner().invoke(app, [name, "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"})
+    assert result.exit_code == 0
+    text = " ".join(result.output.split())
+    defaults = shown_defaults()
+    for entry in SETTINGS:
+        assert entry.flag in text, (name, entry.flag)
+        assert f"Default: {defaults[entry.name]}." in text, (name, entry.name)
+    assert "Default: 4096 (paper), 256 (single-worker)." in text  # ddpg.batch_size, by preset
+    assert "Default: FetchPush-v4." in text
+
+
+def test_the_readme_table_of_settings_is_the_declarations():
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    begin, end = "<!-- settings table: python -m dcrl.config -->\n", "<!-- end of settings table -->"
+    assert begin in readme and end in readme
+    table = readme.split(begin, 1)[1].split(end, 1)[0]
+    assert table == readme_settings_table(), "README's settings table is stale: paste `python -m dcrl.config` there"
+
+
+def test_every_run_folder_config_of_an_older_version_still_loads(tmp_path):
+    """config.json written before test_success_window, stall_after_seconds and target_update_interval existed."""
+    old = RunConfig().resolved().to_dict()
+    for section, key in (("curriculum", "test_success_window"), ("schedule", "stall_after_seconds")):
+        del old[section][key]
+    del old["ddpg"]["target_update_interval"]
+    loaded = RunConfig.from_dict(json.loads(json.dumps(old)))
+    assert loaded.curriculum.test_success_window == 160 and loaded.ddpg.target_update_interval == 40
