@@ -390,10 +390,21 @@ def service_setup(
     from dcrl.services.runtime import configure_logging
 
     if resume_dir is not None:
-        changed = [entry.flag for name, (entry, _) in given.items() if name != "run_dir"]
+        config_file = config_file or resume_dir / "config.json"
+        # A flag that agrees with the run's own config.json is harmless (a restarted container repeats its command
+        # line: compose's `--env ... --continue`); one that would change the run is refused.
+        try:
+            own = build_config(config_file, {}).to_dict()
+
+            def changes_the_run(name: str, entry: DeclaredSetting, value: Any) -> bool:
+                with_flag = build_config(config_file, as_overrides({name: (entry, value)}))
+                return name != "run_dir" and with_flag.to_dict() != own
+
+            changed = [entry.flag for name, (entry, value) in given.items() if changes_the_run(name, entry, value)]
+        except ConfigError as error:
+            raise fail(str(error)) from None
         if changed:
             raise fail(f"--resume continues the run with its own config.json: leave out {', '.join(changed)}")
-        config_file = config_file or resume_dir / "config.json"
     try:
         config = build_config(config_file, as_overrides(given))
         keys = Keys(run)

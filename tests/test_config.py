@@ -279,3 +279,17 @@ def test_every_run_folder_config_of_an_older_version_still_loads(tmp_path):
     del old["ddpg"]["target_update_interval"]
     loaded = RunConfig.from_dict(json.loads(json.dumps(old)))
     assert loaded.curriculum.test_success_window == 160 and loaded.ddpg.target_update_interval == 40
+
+
+def test_a_resumed_service_takes_flags_that_agree_with_its_run_and_refuses_the_others(tmp_path: Path) -> None:
+    """A restarted container repeats its command line (`--env ... --continue`): flags equal to the run's own
+    config.json are harmless; a flag that would change the run is refused before anything starts."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(RunConfig(env_id="FetchPush-v4", seed=3).to_dict()))
+    same = CliRunner().invoke(app, ["learner", "--resume", "--run-dir", str(run), "--env", "FetchPush-v4"])
+    assert same.exit_code == 2 and "has no learner checkpoint" in same.output, same.output  # past the flag check
+    other = CliRunner().invoke(app, ["learner", "--resume", "--run-dir", str(run), "--env", "FetchReach-v4"])
+    assert other.exit_code == 2 and "leave out --env" in other.output, other.output
+    seed = CliRunner().invoke(app, ["curriculum", "--resume", "--run-dir", str(run), "--seed", "4"])
+    assert seed.exit_code == 2 and "leave out --seed" in seed.output, seed.output
