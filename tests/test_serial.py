@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from dcrl.cli import app
 from dcrl.config import RunConfig, ScheduleConfig, Strategy
-from dcrl.runs import METRIC_COLUMNS, EpochTally, read_metrics
+from dcrl.runs import METRIC_COLUMNS, read_metrics
 from dcrl.serial import SerialTrainer
 
 
@@ -101,9 +101,9 @@ def test_her_strategy_never_replaces_goals():
     config = small_config()
     config = dataclasses.replace(config, curriculum=dataclasses.replace(config.curriculum, strategy=Strategy.HER))
     trainer = SerialTrainer(config)
-    tally = EpochTally()
     for _ in range(15):
-        trainer.insert(trainer.collect_round(), tally)
+        trainer.insert(trainer.collect_round())
+    tally = trainer.loop.tally
     state = trainer.strategy.state()
     trainer.close()
     assert tally.episodes == 30 and tally.explorations == 0
