@@ -1,9 +1,11 @@
-"""`dcrl learner`: the Learner behind Zenoh.
+"""`dcrl learner`: the training loop behind Zenoh.
 
-It takes episodes from every actor, inserts them only as fast as the samples-per-insert limiter allows (an episode
-that must wait stays in the bounded inbox, and the actors' credit windows pause them, so nothing is dropped and the
-ratio never drifts), trains, broadcasts weights every `broadcast_every_updates` updates, evaluates the deterministic
-policy after every epoch of env steps, and writes the run folder (metrics, TensorBoard, checkpoints).
+The loop (`TrainingLoop`: learner, limiter, tally, evaluation schedule, stop rule, resume state) is the serial
+trainer's; this service feeds it from the network. It takes episodes from every actor, inserts them only as fast as
+`may_insert` allows (an episode that must wait stays in the bounded inbox, and the actors' credit windows pause
+them, so nothing is dropped and the ratio never drifts), trains the updates owed in bulks that end at each
+broadcast of weights (every `broadcast_every_updates` updates), evaluates after every epoch of env steps, and
+publishes what the other services need: weights, credits, test results, metrics, status and the stop.
 """
 
 from __future__ import annotations
@@ -17,11 +19,8 @@ import numpy as np
 import torch
 
 from dcrl.agent.policy import Policy
-from dcrl.agent.rollout import evaluate
-from dcrl.checkpoint import save_atomically
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, PolicySnapshot, TestResult
-from dcrl.envs import make_env, make_reward_function
 from dcrl.protocol import (
     CURRICULUM_QOS,
     METRICS_QOS,
@@ -37,28 +36,25 @@ from dcrl.protocol import (
     encode_policy,
     encode_test_result,
 )
-from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, EpochTally, RunFolder, next_evaluation
-from dcrl.seeding import evaluation_env_seed, evaluation_rng
+from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, RunFolder
 from dcrl.services.runtime import KeyedInbox, Received, ServiceRuntime
 
-from .learner import Learner
 from .ledger import MAX_ACTORS, EpisodeLedger
-from .rate_limiter import run_rate_limiter
+from .loop import TrainingLoop
 
 log = logging.getLogger("dcrl.learner")
 
-LEARNER_SERVICE_CHECKPOINT_FORMAT = 1
+LEARNER_SERVICE_CHECKPOINT_FORMAT = 2
+"""2: the loop's counters under the serial trainer's names (format 1 named the episode count `episodes_inserted`)."""
 
 
 class LearnerService:
     def __init__(self, config: RunConfig, runtime: ServiceRuntime, run: RunFolder | None) -> None:
         self.config = config
         self.runtime = runtime
-        self.run_folder = run
         self.keys: Keys = runtime.keys
         self.task = config.task
-        self.learner = Learner(config, make_reward_function(self.task.env_id))
-        self.limiter = run_rate_limiter(config)
+        self.loop = TrainingLoop(config, run)
         # One queue per actor key, read in turn, and one ledger queue per actor: a flood on one key drops only
         # that key's messages, and the sequence numbers in the credits let the actors recover from the loss.
         self.episodes = KeyedInbox("learner episodes", capacity_per_key=64, max_keys=MAX_ACTORS)
@@ -66,18 +62,7 @@ class LearnerService:
         self.curriculum_updates = runtime.latest_slot()
         # This start of the learner: its snapshots supersede any earlier start's, whatever their versions.
         self.incarnation = time.time_ns() // 1_000_000
-        self.env_steps = 0
-        self.episodes_inserted = 0
         self.curriculum: CurriculumState | None = None
-        self.eval_env = make_env(self.task.env_id)
-        self.eval_env.reset(seed=evaluation_env_seed(config.seed))
-        self.eval_rng = evaluation_rng(config.seed)
-        self.test_success = 0.0
-        self.tally = EpochTally()
-        self.last_eval_steps = -1
-        self.next_checkpoint = config.schedule.checkpoint_every_env_steps
-        self._saved_at: tuple[int, int, int] | None = None
-        self.started = time.perf_counter()
         self._credits_sent = 0.0
         self.last_insert = time.monotonic()
         self._stall_warned = 0.0
@@ -97,7 +82,7 @@ class LearnerService:
         runtime.serve_latest(keys.latest_policy, lambda: self.snapshot_payload)
         for reply in runtime.query_latest(keys.latest_curriculum, timeout=1.0):
             self.curriculum_updates.put(reply)
-        self.broadcast(self.learner.snapshot())
+        self.broadcast(self.loop.learner.snapshot())
 
     def broadcast(self, snapshot: PolicySnapshot) -> None:
         snapshot = dataclasses.replace(snapshot, incarnation=self.incarnation)
@@ -117,13 +102,13 @@ class LearnerService:
             # No augmentation with goals the curriculum may no longer hold; the next state it publishes restores it.
             log.warning("the curriculum is gone: no transition augmentation until it returns")
             self.curriculum = None
-            self.learner.set_augmentation_goals(np.zeros((0, self.task.goal_dim), np.float32))
+            self.loop.learner.set_augmentation_goals(np.zeros((0, self.task.goal_dim), np.float32))
         update = self.curriculum_updates.take()
         if update is not None:
             state = self.runtime.rejections.decode(lambda payload: decode_curriculum(payload, self.task), update)
             if state is not None:
                 self.curriculum = state
-                self.learner.set_augmentation_goals(state.augmentation_goals)
+                self.loop.learner.set_augmentation_goals(state.augmentation_goals)
 
     def _accept(self, message: Received) -> None:
         try:
@@ -141,22 +126,13 @@ class LearnerService:
         self.ledger.receive(episode, time.monotonic())
 
     def insert_allowed(self) -> bool:
-        """Insert pending episodes while the limiter allows; True if any was inserted."""
+        """Insert pending episodes while the loop allows; True if any was inserted."""
         inserted_any = False
-        # An epoch's evaluation sees exactly its env steps: later episodes wait until it is done.
-        while (
-            self.ledger.peek() is not None
-            and self.env_steps < self.next_eval
-            and self.limiter.can_insert(self.task.max_episode_steps)
-        ):
+        while self.ledger.peek() is not None and self.loop.may_insert():
             episode = self.ledger.pop()
-            self.learner.add_episode(episode)
-            self.limiter.insert(episode.length)
+            # A lag between versions of another learner incarnation means nothing: it is not counted.
             same_learner = episode.policy_incarnation == self.incarnation
-            lag = self.snapshot.version - episode.policy_version if same_learner else None
-            self.tally.add_episode(episode.success, episode.exploration, lag)
-            self.env_steps += episode.length
-            self.episodes_inserted += 1
+            self.loop.insert(episode, self.snapshot.version - episode.policy_version if same_learner else None)
             self.last_insert = time.monotonic()
             inserted_any = True
         if inserted_any or time.monotonic() - self._credits_sent > 1.0:
@@ -182,62 +158,46 @@ class LearnerService:
         Never ahead of the samples-per-insert line, exactly as the serial trainer: when the actors lag, the learner
         waits, so a learning curve in env steps does not depend on which side is faster.
         """
-        batch = self.config.ddpg.batch_size
+        learner = self.loop.learner
         every = self.config.schedule.broadcast_every_updates
         done = 0
-        while done < max_updates and (owed := self.limiter.updates_owed(batch)) > 0:
+        while done < max_updates and (owed := self.loop.updates_owed) > 0:
             # Updates in bulk (one host synchronization each), a bulk ending at the next broadcast at the latest.
-            bulk = min(owed, max_updates - done, every - self.learner.updates % every)
-            metrics = self.learner.update_many(bulk)
-            self.tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q, metrics.updates)
-            self.limiter.sample(bulk * batch)
+            bulk = min(owed, max_updates - done, every - learner.updates % every)
+            self.loop.train(bulk)
             done += bulk
-            if self.learner.updates % every == 0:
-                self.broadcast(self.learner.snapshot())
+            if learner.updates % every == 0:
+                self.broadcast(learner.snapshot())
         return done
 
     def evaluate(self) -> EpochMetrics:
         # The epoch's policy is the learner's current one (as in the serial trainer): broadcast it, then test it.
-        self.broadcast(self.learner.snapshot())
-        policy = Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg)
+        loop = self.loop
+        self.broadcast(loop.learner.snapshot())
+        test_success = loop.test(Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg))
         episodes = self.config.schedule.eval_episodes
-        self.test_success = evaluate(self.eval_env, policy, episodes, self.eval_rng)
         self.test_publisher.put(
-            encode_test_result(TestResult(self.env_steps, self.test_success, episodes, self.snapshot.version))
+            encode_test_result(TestResult(loop.env_steps, test_success, episodes, self.snapshot.version))
         )
-        metrics = self.tally.close(
-            self.env_steps,
-            self.episodes_inserted,
-            self.learner.updates,
-            time.perf_counter() - self.started,
-            self.test_success,
-            self.curriculum.epsilon if self.curriculum is not None else 0.0,
-        )
-        self.last_eval_steps = self.env_steps
-        self.tally = EpochTally()
-        if self.run_folder is not None:
-            self.run_folder.log_epoch(metrics)
+        # The curriculum's epsilon as it last published it: the test result above has not reached it yet.
+        metrics = loop.close_epoch(self.curriculum.epsilon if self.curriculum is not None else 0.0)
         values = {name: float(value) for name, value in dataclasses.asdict(metrics).items() if name != "env_steps"}
         self.metrics_publisher.put(
-            encode_metrics(Metrics(self.runtime.service, self.runtime.instance, self.env_steps, values))
+            encode_metrics(Metrics(self.runtime.service, self.runtime.instance, loop.env_steps, values))
         )
-        log.info("epoch at %d env steps: test success %.2f", self.env_steps, self.test_success)
+        log.info("epoch at %d env steps: test success %.2f", loop.env_steps, test_success)
         return metrics
 
-    @property
-    def next_eval(self) -> int:
-        schedule = self.config.schedule
-        return next_evaluation(self.last_eval_steps, schedule.eval_every_env_steps, schedule.total_env_steps)
-
     def status(self) -> dict[str, float]:
+        loop = self.loop
         return {
-            "env_steps": float(self.env_steps),
-            "episodes": float(self.episodes_inserted),
-            "updates": float(self.learner.updates),
-            "samples_per_insert": self.limiter.samples / max(self.limiter.inserts, 1),
+            "env_steps": float(loop.env_steps),
+            "episodes": float(loop.episodes),
+            "updates": float(loop.learner.updates),
+            "samples_per_insert": loop.limiter.samples / max(loop.limiter.inserts, 1),
             "policy_version": float(self.snapshot.version),
-            "policy_lag": self.tally.mean_policy_lag,
-            "test_success": self.test_success,
+            "policy_lag": loop.tally.mean_policy_lag,
+            "test_success": loop.test_success,
             "epsilon": self.curriculum.epsilon if self.curriculum is not None else 0.0,
             "pending_episodes": float(self.ledger.pending_count() + len(self.episodes)),
             "overflowed": float(self.episodes.overflowed + self.ledger.overflowed),
@@ -264,96 +224,55 @@ class LearnerService:
             log.error(
                 "STALLED: no episode inserted for %.0f s at %d of %d env steps (episodes lost so far: %d, "
                 "overflowed: %d); are the actors running and on this run's network?",
-                stalled, self.env_steps, self.config.schedule.total_env_steps, self.ledger.lost,
+                stalled, self.loop.env_steps, self.config.schedule.total_env_steps, self.ledger.lost,
                 self.episodes.overflowed + self.ledger.overflowed,
             )  # fmt: skip
 
     # --- the loop --------------------------------------------------------------------------------------------------
 
-    def done(self) -> bool:
-        """The budget is spent and evaluated, or an evaluation reached stop_at_test_success."""
-        target = self.config.schedule.stop_at_test_success
-        reached = target is not None and self.last_eval_steps >= 0 and self.test_success >= target
-        budget = self.config.schedule.total_env_steps
-        return (self.env_steps >= budget and self.last_eval_steps == self.env_steps) or reached
-
-    def done_reason(self) -> str:
-        if self.env_steps >= self.config.schedule.total_env_steps:
-            return f"total_env_steps {self.config.schedule.total_env_steps} reached"
-        return f"test success {self.test_success:.2f} reached stop_at_test_success"
-
     def run_until_done(self) -> None:
-        schedule = self.config.schedule
-        batch = self.config.ddpg.batch_size
-        while not self.runtime.should_stop() and not self.done():
+        loop = self.loop
+        while not self.runtime.should_stop() and not loop.finished:
             inserted = self.insert_allowed()
             trained = self.train_allowed(max_updates=8)
             # Nothing to do means the actors are behind: wait for an episode instead of spinning.
             self.receive(wait=0.0 if inserted or trained else 0.02)
-            if self.env_steps >= self.next_eval and self.limiter.updates_owed(batch) == 0:
+            if loop.evaluation_due:
                 self.evaluate()
                 self.save_resume_checkpoint()
-            if self.run_folder is not None and self.env_steps >= self.next_checkpoint:
-                self.next_checkpoint += schedule.checkpoint_every_env_steps
-                self.learner.save(self.run_folder.checkpoint_path(self.env_steps), include_replay=False)
+            loop.save_learner_checkpoint_if_due()
             self.warn_if_stalled()
             self.runtime.publish_status(self.status())
-        if self.done():
-            self.broadcast(self.learner.snapshot())
+        if loop.finished:
+            self.broadcast(loop.learner.snapshot())
             self.runtime.publish_status(self.status(), force=True)
-            self.runtime.publish_stop(self.done_reason())
+            self.runtime.publish_stop(loop.finish_reason())
         self.save_resume_checkpoint()
 
     # --- resume ----------------------------------------------------------------------------------------------------
 
     def save_resume_checkpoint(self) -> None:
-        """The whole learner (replay included) and every counter, so `dcrl learner --resume` continues the run.
+        """The loop's whole state (replay included) and the incarnation, so `dcrl learner --resume` continues the run.
 
         Episodes waiting in the inbox are not saved: they were never inserted, so no counter has seen them.
         """
-        moment = (self.env_steps, self.learner.updates, self.last_eval_steps)
-        if self.run_folder is not None and moment != self._saved_at:  # the replay is big: never write it twice
-            save_atomically(self.state_dict(), self.run_folder.checkpoints / LEARNER_CHECKPOINT)
-            self._saved_at = moment
+        self.loop.save_resume_checkpoint(LEARNER_CHECKPOINT, self.state_dict)
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "format": LEARNER_SERVICE_CHECKPOINT_FORMAT,
-            "learner": self.learner.state_dict(include_replay=True),
-            "limiter": self.limiter.state_dict(),
-            "env_steps": self.env_steps,
-            "episodes_inserted": self.episodes_inserted,
-            "test_success": self.test_success,
-            "last_eval_steps": self.last_eval_steps,
-            "next_checkpoint": self.next_checkpoint,
-            "tally": self.tally.state_dict(),
-            "eval_env_rng": self.eval_env.unwrapped.np_random.bit_generator.state,  # type: ignore[attr-defined]
-            "eval_rng": self.eval_rng.bit_generator.state,
-            "wall_seconds": time.perf_counter() - self.started,
-            "incarnation": self.incarnation,
-        }
+        return {"format": LEARNER_SERVICE_CHECKPOINT_FORMAT, **self.loop.state_dict(), "incarnation": self.incarnation}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Continue from `state_dict`, before `declare`: the first broadcast then carries the next policy version."""
+        if state.get("format") == 1:  # written before the loop was shared: one counter had another name
+            state = {**state, "format": LEARNER_SERVICE_CHECKPOINT_FORMAT, "episodes": state["episodes_inserted"]}
         if state.get("format") != LEARNER_SERVICE_CHECKPOINT_FORMAT:
-            raise ValueError(f"not a learner-service checkpoint of format {LEARNER_SERVICE_CHECKPOINT_FORMAT}")
-        self.learner.load_state_dict(state["learner"])
-        self.limiter.load_state_dict(state["limiter"])
-        self.env_steps = int(state["env_steps"])
-        self.episodes_inserted = int(state["episodes_inserted"])
-        self.test_success = float(state["test_success"])
-        self.last_eval_steps = int(state["last_eval_steps"])
-        self.next_checkpoint = int(state["next_checkpoint"])
-        self.tally = EpochTally.from_state(state["tally"])
-        self.eval_env.unwrapped.np_random.bit_generator.state = state["eval_env_rng"]  # type: ignore[attr-defined]
-        self.eval_rng.bit_generator.state = state["eval_rng"]
-        self.started = time.perf_counter() - float(state["wall_seconds"])
+            raise ValueError(f"not a learner-service checkpoint of format {LEARNER_SERVICE_CHECKPOINT_FORMAT} or 1")
+        self.loop.load_state_dict(state)
         # Later than the checkpoint's even if this machine's clock is behind the one that wrote it.
         self.incarnation = max(self.incarnation, int(state.get("incarnation", 0)) + 1)
-        self._saved_at = (self.env_steps, self.learner.updates, self.last_eval_steps)
 
     def close(self) -> None:
-        self.eval_env.close()
+        self.loop.close()
 
 
 def run_learner(
@@ -367,7 +286,8 @@ def run_learner(
     try:
         if resume_state is not None:
             service.load_state_dict(resume_state)
-            log.info("resumed at %d env steps, policy version %d", service.env_steps, service.learner.snapshots_taken)
+            loop = service.loop
+            log.info("resumed at %d env steps, policy version %d", loop.env_steps, loop.learner.snapshots_taken)
         service.declare()
         # At once, so a learner that crashes before its first epoch can be restarted from a checkpoint too.
         service.save_resume_checkpoint()
