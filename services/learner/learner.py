@@ -1,7 +1,8 @@
 """The learner's state and one update step, without any transport: replay buffer, DDPG and the sampling generator.
 
-The serial trainer calls this directly; the learner service wraps it with Zenoh. Everything a resumed run needs is in
-`save` (the replay buffer optionally), so an interrupted run continues with the identical sequence of updates.
+The training loop (`loop.py`) drives it, for the serial trainer and the learner service alike. Everything a resumed
+run needs is in `save` (the replay buffer optionally), so an interrupted run continues with the identical sequence
+of updates.
 """
 
 from __future__ import annotations
