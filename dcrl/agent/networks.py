@@ -84,21 +84,17 @@ def actor_weights_to_numpy(actor: Actor) -> dict[str, np.ndarray]:
 
 
 def load_actor_weights(actor: Actor, weights: dict[str, np.ndarray]) -> None:
-    """Load float32 numpy weights from `actor_weights_to_numpy` into an actor of the same shape."""
-    expected = actor.state_dict()
-    missing = sorted(set(expected) - set(weights))
-    unexpected = sorted(set(weights) - set(expected))
-    if missing or unexpected:
-        raise ValueError(
-            f"actor weights do not fit this network: missing {missing}, unexpected {unexpected}; "
-            "build the actor with the learner's hidden_size and hidden_layers"
+    """Load float32 numpy weights from `actor_weights_to_numpy` into an actor of the same shape.
+
+    torch's strict load is the one check of names and shapes here (a decoded policy message was checked against
+    the receiving network's template at the edge already); its refusal gets the hint of what to change.
+    """
+    try:
+        actor.load_state_dict(
+            {name: torch.from_numpy(np.asarray(array, dtype=np.float32)) for name, array in weights.items()}
         )
-    for name, tensor in expected.items():
-        if tuple(weights[name].shape) != tuple(tensor.shape):
-            raise ValueError(
-                f"actor weight {name!r} has shape {tuple(weights[name].shape)}, the network needs "
-                f"{tuple(tensor.shape)}; build the actor with the learner's hidden_size and hidden_layers"
-            )
-    actor.load_state_dict(
-        {name: torch.from_numpy(np.asarray(array, dtype=np.float32)) for name, array in weights.items()}
-    )
+    except RuntimeError as error:
+        raise ValueError(
+            f"actor weights do not fit this network ({' '.join(str(error).split())}); "
+            "build the actor with the learner's hidden_size and hidden_layers"
+        ) from None
