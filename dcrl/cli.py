@@ -25,7 +25,6 @@ from typer.models import ParamMeta
 from dcrl.config import RunConfig, shown_defaults
 from dcrl.errors import ConfigError
 from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names
-from dcrl.runs import EpochMetrics
 from dcrl.settings import DeclaredSetting, declared_settings, to_plain
 
 app = typer.Typer(
@@ -155,15 +154,6 @@ def fail(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
-def format_progress(metrics: EpochMetrics) -> str:
-    return (
-        f"steps {metrics.env_steps:>9,d}  episodes/s {metrics.episodes_per_second:6.1f}  "
-        f"updates/s {metrics.updates_per_second:6.1f}  test success {metrics.test_success:5.2f}  "
-        f"epsilon {metrics.epsilon:5.3f}  policy lag {metrics.policy_lag:4.1f}  "
-        f"critic {metrics.critic_loss:7.4f}  [{metrics.wall_seconds:7.1f} s]"
-    )
-
-
 @app.command(cls=ConfigCommand)
 def train(
     ctx: typer.Context,
@@ -242,6 +232,7 @@ def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False)
     """A serial run in config.run_dir; SIGINT or SIGTERM stop it after the current round with a checkpoint."""
     import signal
 
+    from dcrl.progress import SERIAL_COLUMNS, ProgressTable, epoch_cells
     from dcrl.runs import SERIAL_CHECKPOINT, RunFolder
     from dcrl.serial import SerialTrainer
 
@@ -279,8 +270,9 @@ def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False)
         typer.echo(f"{stopping[0]}: stopping after this round with a checkpoint (again to stop at once)", err=True)
 
     previous = {signum: signal.signal(signum, request_stop) for signum in (signal.SIGINT, signal.SIGTERM)}
+    table = ProgressTable(SERIAL_COLUMNS)  # one row per epoch on stdout, coloured only on a terminal
     try:
-        trainer.run(on_epoch=lambda metrics: typer.echo(format_progress(metrics)), stop_early=lambda: bool(stopping))
+        trainer.run(on_epoch=lambda metrics: table.row(epoch_cells(metrics)), stop_early=lambda: bool(stopping))
     except KeyboardInterrupt:
         typer.echo("interrupted: the run folder holds every finished epoch and the last checkpoint", err=True)
     finally:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
+from dcrl.progress import DISTRIBUTED_COLUMNS, ProgressTable, StatusSnapshot, stall_note, status_cells, waiting_text
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.runs import LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir
@@ -46,7 +47,7 @@ def run_name_for(path: Path) -> str:
 
 @dataclass
 class Progress:
-    """The newest status of every service instance, folded into one progress line."""
+    """The newest status of every service instance, folded into one `StatusSnapshot` per progress row."""
 
     statuses: dict[tuple[str, str], Status] = field(default_factory=dict)
     started: float = field(default_factory=time.monotonic)
@@ -67,32 +68,48 @@ class Progress:
     def counter(self, service: str, name: str) -> float:
         return sum(status.counters.get(name, 0.0) for status in self.of(service))
 
-    def line(self) -> str | None:
+    def snapshot(self) -> StatusSnapshot | None:
+        """The run now, with the rates since the previous snapshot; None while no learner reports."""
         now = time.monotonic()
         if not self.of("learner"):
-            actors = len(self.of("actor"))
-            return f"waiting for the learner ({actors} actors, curriculum {'up' if self.of('curriculum') else 'down'})"
+            return None
         elapsed = max(now - self.last_line, 1e-9) if self.last_line else max(now - self.started, 1e-9)
         steps = self.counter("learner", "env_steps")
         episodes = self.counter("learner", "episodes")
         updates = self.counter("learner", "updates")
         rates = (episodes - self.last_episodes) / elapsed, (updates - self.last_updates) / elapsed
         self.last_line, self.last_steps, self.last_episodes, self.last_updates = now, steps, episodes, updates
-        total = self.counter("learner", "total_env_steps")
         # Every instance's own count, the launcher's among them (it publishes a status like every service).
         rejected = int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
         # The learner counts every gap in an actor's sequence numbers, the written-off episodes too once the actor
         # publishes again: its count alone is the number lost.
         lost = int(self.counter("learner", "episodes_lost"))
-        stalled = self.counter("learner", "stalled_seconds")
-        return (
-            f"steps {int(steps):>9,d}/{int(total):,d}  episodes/s {rates[0]:6.1f}  updates/s {rates[1]:6.1f}  "
-            f"test success {self.counter('learner', 'test_success'):4.2f}  "
-            f"epsilon {self.counter('curriculum', 'epsilon'):5.3f}  "
-            f"policy lag {self.counter('learner', 'policy_lag'):4.1f}  actors {len(self.of('actor'))}  "
-            f"rejected {rejected}  lost {lost}  restarts {self.restarts}  [{now - self.started:7.1f} s]"
-            + (f"  STALLED {stalled:.0f} s: no episode inserted" if stalled else "")
+        # A learner status without critic_loss shows "-" rather than a made-up 0.
+        critic = [s.counters["critic_loss"] for s in self.of("learner") if "critic_loss" in s.counters]
+        return StatusSnapshot(
+            env_steps=int(steps),
+            total_env_steps=int(self.counter("learner", "total_env_steps")),
+            episodes_per_second=rates[0],
+            updates_per_second=rates[1],
+            test_success=self.counter("learner", "test_success"),
+            epsilon=self.counter("curriculum", "epsilon"),
+            policy_lag=self.counter("learner", "policy_lag"),
+            critic_loss=sum(critic) if critic else None,
+            wall_seconds=now - self.started,
+            actors=len(self.of("actor")),
+            rejected=rejected,
+            lost=lost,
+            restarts=self.restarts,
+            stalled_seconds=max(self.counter("learner", "stalled_seconds"), 0.0),
         )
+
+    def show(self, table: ProgressTable) -> None:
+        """One progress row on `table` (a stall in red after it), or what the launcher waits for."""
+        snapshot = self.snapshot()
+        if snapshot is None:
+            table.note(waiting_text(len(self.of("actor")), bool(self.of("curriculum"))))
+        else:
+            table.row(status_cells(snapshot), stall_note(snapshot.stalled_seconds))
 
 
 class LocalRun:
@@ -213,6 +230,7 @@ def run_local(
             statuses = Inbox("launcher status", capacity=1024)
             runtime.subscribe(runtime.keys.all_status, statuses.callback)
             progress = Progress()
+            table = ProgressTable(DISTRIBUTED_COLUMNS)  # stdout: coloured on a terminal, plain text in a log
             next_line = time.monotonic() + progress_interval
             try:
                 while not runtime.should_stop() and not interrupted.is_set():
@@ -224,9 +242,7 @@ def run_local(
                         message = statuses.get_nowait()
                     if time.monotonic() >= next_line:
                         next_line += progress_interval
-                        line = progress.line()
-                        if line:
-                            print(line, flush=True)
+                        progress.show(table)
                     for event in local.supervisor.poll():
                         print(f"{event.child} {event.what}: {event.detail}", flush=True)
                         progress.restarts = local.supervisor.restarts
@@ -247,9 +263,7 @@ def run_local(
                 print("interrupted: stopping every service (each checkpoints as it stops)", flush=True)
                 runtime.publish_stop("interrupted by user")
                 code = 130
-            line = progress.line()
-            if line:
-                print(line, flush=True)
+            progress.show(table)
     finally:
         local.stop()
         for signum, handler in previous_handlers.items():

@@ -40,12 +40,14 @@ def test_ctrl_c_stops_every_process_and_keeps_the_run_folder(processes, tmp_path
         log=log,
     )
 
-    def first_epoch_done() -> bool:  # a progress line past step 0 and an epoch in the run folder to keep
+    def past_step_0(line: str) -> bool:  # a progress row: env steps done/total first, e.g. 1,000/1,000,000
+        done, slash, total = (line.split() or [""])[0].replace(",", "").partition("/")
+        return slash == "/" and done.isdigit() and total.isdigit() and int(done) > 0
+
+    def first_epoch_done() -> bool:  # a progress row past step 0 and an epoch in the run folder to keep
         assert launcher.poll() is None, log.read_text()
-        progressed = any(
-            "steps" in line and "test success" in line and not line.startswith("steps         0")
-            for line in log.read_text().splitlines()
-        )
+        output = log.read_text()
+        progressed = "test success" in output and any(past_step_0(line) for line in output.splitlines())
         metrics = run / "metrics.csv"
         return progressed and metrics.is_file() and len(metrics.read_text().splitlines()) >= 2
 

@@ -83,7 +83,8 @@ def test_serial_run_holds_the_samples_per_insert_ratio_and_writes_the_run_folder
         ],  # fmt: skip
     )
     assert result.exit_code == 0, result.output
-    assert "test success" in result.output
+    first_cells = [line.split()[0] for line in result.output.splitlines() if line.strip()]
+    assert "test success" in result.output and {"300", "600"} <= set(first_cells)  # the header, a row per epoch
     run = tmp_path / "run"
     config = RunConfig.from_dict(json.loads((run / "config.json").read_text()))
     assert config.env_id == "FetchReach-v4" and config.curriculum.alpha == 0.5  # resolved
