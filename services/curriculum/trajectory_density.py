@@ -1,0 +1,275 @@
+"""MEP's trajectory density model (Zhao et al. 2019), curriculum side: fit a mixture to whole achieved-goal paths.
+
+MEP replays an episode more often the rarer its whole achieved-goal trajectory is. The rarity comes from a
+variational Bayesian Gaussian mixture fitted to the trajectories flattened into one vector each (T + 1 rows of the
+goal, 51 x 3 = 153 numbers on the Fetch tasks), as the authors' code does: sklearn's BayesianGaussianMixture with a
+Dirichlet-distribution weight prior, 3 components, full covariances (sklearn's default, which that code keeps).
+
+In dcrl the curriculum fits the model off the learner's critical path, on its own `TrajectoryBuffer` of recent
+trajectories, and publishes `GaussianMixtureParameters`; the learner scores its replay episodes with them in numpy
+(`dcrl.services.learner.priorities.mixture_log_density`) and samples episodes by rank.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.special import digamma
+from sklearn.mixture import BayesianGaussianMixture
+from threadpoolctl import threadpool_limits
+
+# The curriculum's default window of trajectories. MEP refits once per epoch on the whole replay buffer; the paper
+# regime's epoch is 1,600 episodes, so 2,000 recent trajectories cover a little more than one epoch, which is the
+# behaviour a once-per-epoch refit describes. The fit cost grows faster than linearly in the number of
+# trajectories for 153-dimensional full covariances (several seconds at 2,000, minutes at 10,000), and the
+# curriculum shares its cores with the actors and the learner, so the window is not the whole replay buffer.
+DEFAULT_TRAJECTORY_CAPACITY = 2000
+
+
+def trajectory_features(achieved_goal: np.ndarray) -> np.ndarray:
+    """(E, T + 1, G) achieved-goal trajectories -> (E, (T + 1) * G) vectors, row-major (step 0's goal first).
+
+    Not normalized, as in the authors' code: the achieved goals of one task already share units (metres), and
+    the density is only compared across trajectories of one fit.
+    """
+    achieved_goal = np.asarray(achieved_goal)
+    if achieved_goal.ndim != 3 or 0 in achieved_goal.shape:
+        raise ValueError(
+            f"trajectory_features needs achieved goals of shape (episodes, T + 1, goal_dim), got {achieved_goal.shape}"
+        )
+    episodes, rows, goal_dim = achieved_goal.shape
+    return achieved_goal.reshape(episodes, rows * goal_dim)
+
+
+def _frozen_float64(name: str, value: Any, ndim: int) -> np.ndarray:
+    array = np.array(value, dtype=np.float64, copy=True)
+    if array.ndim != ndim:
+        raise ValueError(f"GaussianMixtureParameters.{name} must be {ndim}-D, got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"GaussianMixtureParameters.{name} holds NaN or inf")
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class GaussianMixtureParameters:
+    """What the learner needs to evaluate the fitted mixture's `score_samples`, as read-only float64 arrays.
+
+    log p(x) = logsumexp_k [ log_offsets_k + log N(x; means_k, (L_k L_k^T)^-1) ], with L_k = precisions_cholesky_k
+    (upper triangular, positive diagonal, as sklearn stores it for full covariances).
+
+    `log_offsets` is not log(weights). sklearn's variational mixture scores a sample with the expected log weight
+    E[log pi_k] = digamma(alpha_k) - digamma(sum alpha) plus Wishart and mean-precision terms,
+    -D/2 log nu_k + (D log 2 + sum_i digamma((nu_k - i) / 2) - D / beta_k) / 2, per component; with D = 153 those
+    terms move components by tens of nats relative to each other, so the plug-in mixture with `weights` would rank
+    trajectories differently from the authors' code. `weights` (the posterior mean mixing weights, summing to 1)
+    travel along for logs only.
+
+    float64 rather than float32: the fitted precisions of nearly constant dimensions (a block that never moved)
+    reach 1e6, so float32 means and Cholesky factors would shift log-densities by far more than the 1e-6 relative
+    agreement with sklearn; 3 x 153 x 153 float64 numbers are about 0.56 MB, sent once per refit.
+    """
+
+    weights: np.ndarray  # (K,)
+    log_offsets: np.ndarray  # (K,)
+    means: np.ndarray  # (K, D)
+    precisions_cholesky: np.ndarray  # (K, D, D)
+
+    def __post_init__(self) -> None:
+        weights = _frozen_float64("weights", self.weights, 1)
+        log_offsets = _frozen_float64("log_offsets", self.log_offsets, 1)
+        means = _frozen_float64("means", self.means, 2)
+        chol = _frozen_float64("precisions_cholesky", self.precisions_cholesky, 3)
+        k, d = means.shape
+        if k < 1 or d < 1:
+            raise ValueError(f"GaussianMixtureParameters needs at least one component and dimension, got {means.shape}")
+        if weights.shape != (k,) or log_offsets.shape != (k,) or chol.shape != (k, d, d):
+            raise ValueError(
+                f"GaussianMixtureParameters with means {means.shape} needs weights and log_offsets ({k},) and "
+                f"precisions_cholesky ({k}, {d}, {d}); got {weights.shape}, {log_offsets.shape}, {chol.shape}"
+            )
+        if (weights < 0).any() or not math.isclose(float(weights.sum()), 1.0, rel_tol=1e-6):
+            raise ValueError(f"GaussianMixtureParameters.weights must be >= 0 and sum to 1, got {weights}")
+        # The log-determinant is the sum of the log diagonal only for a triangular factor with a positive diagonal.
+        if (np.tril(chol, k=-1) != 0).any():
+            raise ValueError(
+                "GaussianMixtureParameters.precisions_cholesky must be upper triangular (sklearn's layout)"
+            )
+        if not (np.diagonal(chol, axis1=1, axis2=2) > 0).all():
+            raise ValueError("GaussianMixtureParameters.precisions_cholesky must have a positive diagonal")
+        for name, array in (("weights", weights), ("log_offsets", log_offsets), ("means", means)):
+            object.__setattr__(self, name, array)
+        object.__setattr__(self, "precisions_cholesky", chol)
+
+    @property
+    def n_components(self) -> int:
+        return int(self.means.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.means.shape[1])
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The four arrays (copies, writable), for a checkpoint or a message."""
+        return {
+            "weights": self.weights.copy(),
+            "log_offsets": self.log_offsets.copy(),
+            "means": self.means.copy(),
+            "precisions_cholesky": self.precisions_cholesky.copy(),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> GaussianMixtureParameters:
+        return cls(
+            weights=state["weights"],
+            log_offsets=state["log_offsets"],
+            means=state["means"],
+            precisions_cholesky=state["precisions_cholesky"],
+        )
+
+
+def _variational_log_offsets(model: BayesianGaussianMixture, dim: int) -> np.ndarray:
+    """Per component, the terms sklearn's BayesianGaussianMixture.score_samples adds to log N(x; mean, precision).
+
+    Computed from the fitted public attributes (weight_concentration_, degrees_of_freedom_, mean_precision_) for
+    the Dirichlet-distribution weight prior; tests check the result against score_samples.
+    """
+    concentration = np.asarray(model.weight_concentration_, dtype=np.float64)
+    expected_log_weight = digamma(concentration) - digamma(concentration.sum())
+    dof = np.asarray(model.degrees_of_freedom_, dtype=np.float64)
+    mean_precision = np.asarray(model.mean_precision_, dtype=np.float64)
+    log_lambda = dim * math.log(2.0) + digamma(0.5 * (dof[np.newaxis, :] - np.arange(dim)[:, np.newaxis])).sum(0)
+    return expected_log_weight - 0.5 * dim * np.log(dof) + 0.5 * (log_lambda - dim / mean_precision)
+
+
+def fit_trajectory_mixture(
+    features: np.ndarray, n_components: int = 3, *, seed: int, blas_threads: int | None = 1
+) -> GaussianMixtureParameters:
+    """Fit MEP's density model to trajectory features (N, D) and return its parameters.
+
+    BayesianGaussianMixture(weight_concentration_prior_type="dirichlet_distribution", n_components=3,
+    covariance_type="full") as the authors' code, other settings sklearn's defaults (k-means initialization, 100
+    EM iterations at most, reg_covar 1e-6), plus random_state=seed, which the authors' code leaves unset. sklearn
+    warns (ConvergenceWarning) when 100 iterations do not converge; the parameters are usable either way, as in
+    the authors' code. The features are fitted in float64 (achieved goals arrive as float32).
+
+    `blas_threads` caps the BLAS threads of the fit (None: leave the process's setting). One by default: the fit is
+    a chain of (N, 153) x (153, 153) products too small to gain from threads, and on cores shared with the actors
+    and the learner OpenBLAS's spinning threads made a 2,000-trajectory fit 10-15 times slower (about 100-160 s
+    instead of 7-12 s for 96 EM iterations on 2 busy cores).
+    """
+    features = np.asarray(features, dtype=np.float64)
+    if n_components < 1:
+        raise ValueError(f"n_components must be >= 1, got {n_components}")
+    if features.ndim != 2 or features.shape[1] < 1:
+        raise ValueError(f"trajectory features must have shape (trajectories, dim), got {features.shape}")
+    if blas_threads is not None and blas_threads < 1:
+        raise ValueError(f"blas_threads must be >= 1 or None, got {blas_threads}")
+    needed = max(2, n_components)
+    if len(features) < needed:
+        raise ValueError(
+            f"a {n_components}-component mixture needs at least {needed} trajectories, got {len(features)}"
+        )
+    if not np.isfinite(features).all():
+        raise ValueError("trajectory features hold NaN or inf")
+    model = BayesianGaussianMixture(
+        n_components=n_components,
+        covariance_type="full",
+        weight_concentration_prior_type="dirichlet_distribution",
+        random_state=seed,
+    )
+    with threadpool_limits(limits=blas_threads, user_api="blas"):
+        model.fit(features)
+    return mixture_parameters(model)
+
+
+def mixture_parameters(model: BayesianGaussianMixture) -> GaussianMixtureParameters:
+    """The parameters of a fitted full-covariance, Dirichlet-distribution BayesianGaussianMixture."""
+    if model.covariance_type != "full" or model.weight_concentration_prior_type != "dirichlet_distribution":
+        raise ValueError(
+            "mixture_parameters reads full-covariance mixtures with a dirichlet_distribution weight prior, got "
+            f"covariance_type={model.covariance_type!r}, "
+            f"weight_concentration_prior_type={model.weight_concentration_prior_type!r}"
+        )
+    if not hasattr(model, "means_"):
+        raise ValueError("mixture_parameters needs a fitted mixture")
+    means = np.asarray(model.means_, dtype=np.float64)
+    return GaussianMixtureParameters(
+        weights=model.weights_,
+        log_offsets=_variational_log_offsets(model, means.shape[1]),
+        means=means,
+        # sklearn's factor of a full precision is the transpose of a lower-triangular inverse, so its strict lower
+        # part is exactly zero; triu makes the layout check independent of that detail.
+        precisions_cholesky=np.triu(model.precisions_cholesky_),
+    )
+
+
+class TrajectoryBuffer:
+    """The curriculum's FIFO ring of the `capacity` most recent achieved-goal trajectories, float32.
+
+    FIFO, as the curriculum's goal buffers: the density model should describe the agent's recent behaviour, so the
+    oldest trajectory is the one to forget.
+    """
+
+    def __init__(self, capacity: int, trajectory_length: int, goal_dim: int) -> None:
+        """`trajectory_length` is T + 1, the rows of one episode's `achieved_goal`."""
+        if capacity < 1 or trajectory_length < 1 or goal_dim < 1:
+            raise ValueError(
+                "TrajectoryBuffer needs capacity, trajectory_length (T + 1) and goal_dim >= 1, got "
+                f"{capacity}, {trajectory_length} and {goal_dim}"
+            )
+        self.capacity = capacity
+        self.trajectory_length = trajectory_length
+        self.goal_dim = goal_dim
+        self._achieved_goal = np.zeros((capacity, trajectory_length, goal_dim), dtype=np.float32)
+        self._next = 0  # the slot the next trajectory goes to: the oldest one once the buffer is full
+        self._size = 0
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, achieved_goal: np.ndarray) -> None:
+        """Append one episode's achieved goals, shape (T + 1, goal_dim)."""
+        achieved_goal = np.asarray(achieved_goal, dtype=np.float32)
+        expected = (self.trajectory_length, self.goal_dim)
+        if achieved_goal.shape != expected:
+            raise ValueError(f"a trajectory must have shape {expected} (T + 1, goal_dim), got {achieved_goal.shape}")
+        if not np.isfinite(achieved_goal).all():
+            raise ValueError("trajectory holds NaN or inf")
+        self._achieved_goal[self._next] = achieved_goal
+        self._next = (self._next + 1) % self.capacity
+        self._size = min(self._size + 1, self.capacity)
+
+    def trajectories(self) -> np.ndarray:
+        """A copy of the stored trajectories, oldest first: (len(self), T + 1, goal_dim) float32."""
+        if self._size < self.capacity:
+            return self._achieved_goal[: self._size].copy()
+        return np.concatenate([self._achieved_goal[self._next :], self._achieved_goal[: self._next]])
+
+    def features(self) -> np.ndarray:
+        """`trajectory_features` of the stored trajectories, oldest first: (len(self), (T + 1) * goal_dim)."""
+        return self.trajectories().reshape(self._size, self.trajectory_length * self.goal_dim)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"achieved_goal": self._achieved_goal.copy(), "next": self._next, "size": self._size}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        achieved_goal = np.asarray(state["achieved_goal"], dtype=np.float32)
+        if achieved_goal.shape != self._achieved_goal.shape:
+            raise ValueError(
+                f"trajectory buffer checkpoint holds shape {achieved_goal.shape}; this buffer is "
+                f"{self._achieved_goal.shape}: build it with the checkpoint's capacity and task"
+            )
+        next_slot, size = int(state["next"]), int(state["size"])
+        if not (0 <= size <= self.capacity and 0 <= next_slot < self.capacity):
+            raise ValueError(
+                f"trajectory buffer checkpoint has next = {next_slot}, size = {size}; capacity {self.capacity}"
+            )
+        if size < self.capacity and next_slot != size:
+            raise ValueError(f"trajectory buffer checkpoint is not full (size {size}) but next = {next_slot} != size")
+        self._achieved_goal[:] = achieved_goal
+        self._next = next_slot
+        self._size = size
