@@ -29,7 +29,7 @@ import numpy as np
 import zenoh
 
 from dcrl.cli import build_config
-from dcrl.data import CurriculumState, Episode, NormalizerStats, PolicySnapshot, TestResult
+from dcrl.data import CurriculumState, DensityGoals, Episode, NormalizerStats, PolicySnapshot, TestResult
 from dcrl.envs import TASKS
 from dcrl.launch import LocalRun
 from dcrl.protocol import (
@@ -72,7 +72,7 @@ def valid_payloads(env_id: str) -> dict[str, bytes]:
     return {
         "episode": encode_episode(episode),
         "policy": encode_policy(PolicySnapshot(1, weights, stats, goal_stats)),
-        "curriculum": encode_curriculum(CurriculumState(1, 0.5, 0.1, goal[None], goal[None])),
+        "curriculum": encode_curriculum(CurriculumState(1, 0.5, 0.1, DensityGoals(goal[None], goal[None]))),
         "test_result": encode_test_result(TestResult(100, 0.5, 10, 1)),
         "credits": encode_credits(Credits(1, {0: 1}, {})),
         "stop": encode_stop(Stop("forged")),

@@ -29,12 +29,11 @@ from dcrl.protocol.session import SessionConfig, open_session
 def actor_side(config: RunConfig, port: int, index: int, ready: multiprocessing.Event) -> None:
     import torch
 
-    from dcrl.agent.policy import Policy
-    from dcrl.services.actor.service import actor_weight_template
+    from dcrl.agent.policy import Policy, weight_templates
 
     torch.set_num_threads(1)
     keys = Keys("latency")
-    template = actor_weight_template(config)
+    template, _ = weight_templates(config.task, config.ddpg, with_critic=False)
     inbox: queue.Queue[bytes] = queue.Queue()
     with open_session(SessionConfig(loopback_port=port)) as session:
         session.declare_subscriber(keys.policy, lambda sample: inbox.put(sample.payload.to_bytes()))

@@ -51,6 +51,7 @@ def snapshot_state(snapshot: PolicySnapshot) -> dict[str, Any]:
     return {
         "version": snapshot.version,
         "actor_weights": {name: array_to_tensor(value) for name, value in snapshot.actor_weights.items()},
+        "critic_weights": {name: array_to_tensor(value) for name, value in snapshot.critic_weights.items()},
         "observation_stats": [
             array_to_tensor(snapshot.observation_stats.mean),
             array_to_tensor(snapshot.observation_stats.std),
@@ -63,6 +64,30 @@ def snapshot_from_state(state: dict[str, Any]) -> PolicySnapshot:
     return PolicySnapshot(
         version=int(state["version"]),
         actor_weights={name: tensor_to_array(value) for name, value in state["actor_weights"].items()},
+        # Checkpoints written before strategies valued goals have no critic here: none was sent then either.
+        critic_weights={name: tensor_to_array(value) for name, value in state.get("critic_weights", {}).items()},
         observation_stats=NormalizerStats(*(tensor_to_array(t) for t in state["observation_stats"])),
         goal_stats=NormalizerStats(*(tensor_to_array(t) for t in state["goal_stats"])),
     )
+
+
+def arrays_to_tensors(state: Any) -> Any:
+    """A state of nested dicts and lists with every numpy array turned into a tensor: weights-only loadable."""
+    if isinstance(state, np.ndarray):
+        return array_to_tensor(state)
+    if isinstance(state, dict):
+        return {key: arrays_to_tensors(value) for key, value in state.items()}
+    if isinstance(state, list):
+        return [arrays_to_tensors(value) for value in state]
+    return state
+
+
+def tensors_to_arrays(state: Any) -> Any:
+    """The inverse of `arrays_to_tensors`: every tensor of a loaded state back into a numpy array."""
+    if isinstance(state, torch.Tensor):
+        return tensor_to_array(state)
+    if isinstance(state, dict):
+        return {key: tensors_to_arrays(value) for key, value in state.items()}
+    if isinstance(state, list):
+        return [tensors_to_arrays(value) for value in state]
+    return state

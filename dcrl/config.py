@@ -42,10 +42,24 @@ from dcrl.settings import (
 
 
 class Strategy(enum.StrEnum):
-    """How exploration goals are chosen and how replay batches are augmented."""
+    """Which goals episodes pursue and which transitions the learner trains on, on top of DDPG + HER.
+
+    docs/strategies.md says what each does, where it acts (rollout goal, replay batch, replay priority) and how it
+    follows or departs from its authors' code.
+    """
 
     DCRL = "dcrl"  # the paper's density-based curriculum (Section IV)
     HER = "her"  # no curriculum at all: DDPG + HER on the task's own goals
+    MEGA = "mega"  # Pitis et al. 2020: pursue the rarest achieved goal the critic still values
+    OMEGA = "omega"  # MEGA mixed with the task's goal, the more the closer p_ag gets to p_dg
+    HGG = "hgg"  # Ren et al. 2019: hindsight goals matched to tasks by a min-cost assignment
+    CHER = "cher"  # Fang et al. 2019: replay batches selected for diversity and proximity
+    MEP = "mep"  # Zhao et al. 2019: replay episodes prioritized by the rarity of their trajectory
+
+    @property
+    def values_goals(self) -> bool:
+        """Whether the strategy needs the critic where goals are chosen (the policy message then carries it)."""
+        return self in (Strategy.MEGA, Strategy.OMEGA, Strategy.HGG)
 
 
 class Ranking(enum.StrEnum):
@@ -98,7 +112,9 @@ class ReplayConfig:
 
 @dataclass(frozen=True)
 class CurriculumConfig:
-    strategy: Strategy = setting(Strategy.DCRL, "dcrl: the paper's curriculum; her: none.", one_of(Strategy))
+    strategy: Strategy = setting(
+        Strategy.DCRL, "dcrl: the paper's curriculum; her: none; or a baseline (docs/strategies.md).", one_of(Strategy)
+    )
     ranking: Ranking = setting(Ranking.ENTROPY, "entropy (Ours_E, Eq. 6) or density (Ours_D, Eq. 5).", one_of(Ranking))
     alpha: float | None = setting(
         None,
@@ -141,6 +157,128 @@ class CurriculumConfig:
     goal_exploration: bool = setting(True, "Ablation GE: pursue exploration goals with probability epsilon.", boolean())
     goal_augmentation: bool = setting(True, "Ablation GA: add B_aug to B_ag.", boolean())
     transition_augmentation: bool = setting(True, "Ablation TA: add augmented transitions to each update.", boolean())
+
+
+@dataclass(frozen=True)
+class MegaConfig:
+    """MEGA and OMEGA (spitis/mrl's defaults): the achieved-goal density, the candidates and the value cutoff."""
+
+    candidates: int = setting(
+        100, "Achieved goals an actor scores per episode (MEGA, OMEGA).", integer_at_least(1), flag="--mega-candidates"
+    )
+    published_candidates: int = setting(
+        1000,
+        "Achieved goals with their density in each curriculum message (MEGA, OMEGA).",
+        integer_at_least(1),
+        flag="--mega-published-candidates",
+    )
+    """Each episode's candidates are drawn from these; mrl draws them from its whole buffer at every episode."""
+    achieved_buffer_size: int = setting(
+        1_000_000, "Achieved goals the curriculum keeps (MEGA, OMEGA).", integer_at_least(1), flag="--mega-buffer-size"
+    )
+    kde_samples: int = setting(
+        10_000, "Achieved goals the density is fitted on (MEGA, OMEGA).", integer_at_least(1), flag="--mega-kde-samples"
+    )
+    bandwidth: float = setting(
+        0.1, "Gaussian KDE bandwidth on z-scored goals (MEGA, OMEGA).", number_above(0), flag="--mega-bandwidth"
+    )
+    cutoff: float = setting(
+        -3.0,
+        "Initial and highest Q cutoff of reachable goals (MEGA, OMEGA).",
+        inclusive(-1000.0, 0.0),
+        flag="--mega-cutoff",
+    )
+    """Q values of the sparse 0 / -1 reward lie in [-1 / (1 - gamma), 0]."""
+    success_window: int = setting(
+        10,
+        "Episodes whose success on their own goal moves the cutoff (MEGA, OMEGA).",
+        integer_at_least(1),
+        flag="--mega-success-window",
+    )
+    omega_beta: float = setting(
+        -3.0, "OMEGA's beta of alpha = 1 / max(beta + KL, 1).", any_number("a number"), flag="--omega-beta"
+    )
+
+
+@dataclass(frozen=True)
+class HggConfig:
+    """HGG (the authors' defaults): the trajectory pool, the matching cost and the goal noise."""
+
+    pool_size: int = setting(
+        1000, "Achieved-goal trajectories HGG matches from.", integer_at_least(1), flag="--hgg-pool-size"
+    )
+    tasks_per_match: int = setting(
+        50,
+        "Tasks matched at a time; HGG matches anew after as many episodes.",
+        integer_at_least(1),
+        flag="--hgg-tasks-per-match",
+    )
+    distance_weight: float = setting(
+        3.0, "c: weight of the initial-state distance in HGG's cost.", number_at_least(0), flag="--hgg-distance-weight"
+    )
+    value_scale: float = setting(
+        5.0, "L: the value term of HGG's cost is divided by it.", number_above(0), flag="--hgg-value-scale"
+    )
+    goal_noise: float = setting(
+        0.05, "Std (metres) of the noise on a matched goal's x and y.", number_at_least(0), flag="--hgg-goal-noise"
+    )
+    min_movement: float = setting(
+        0.01,
+        "Metres the object must move for a trajectory to enter the pool.",
+        number_at_least(0),
+        flag="--hgg-min-movement",
+    )
+    distance_resets: int = setting(
+        1000, "Resets that measure the largest start-goal distance.", integer_at_least(1), flag="--hgg-distance-resets"
+    )
+
+
+@dataclass(frozen=True)
+class CherConfig:
+    """CHER (the authors' defaults): each batch is selected in groups from HER-relabeled candidates."""
+
+    candidates_per_group: int = setting(
+        128, "HER-relabeled candidates of each selection group.", integer_at_least(2), flag="--cher-candidates"
+    )
+    picks_per_group: int = setting(
+        64,
+        "Transitions selected from each group (ddpg.batch_size must be a multiple).",
+        integer_at_least(1),
+        flag="--cher-picks",
+    )
+    samples_per_pick: int = setting(
+        3,
+        "Random candidates the lazier-than-lazy greedy compares per pick.",
+        integer_at_least(1),
+        flag="--cher-samples-per-pick",
+    )
+    lambda_base: float = setting(
+        1.0001,
+        "lambda = base ^ (updates this epoch) weighs proximity against diversity.",
+        number_at_least(1),
+        flag="--cher-lambda-base",
+    )
+
+
+@dataclass(frozen=True)
+class MepConfig:
+    """MEP (the authors' defaults): a Bayesian Gaussian mixture over trajectories ranks the replay's episodes."""
+
+    components: int = setting(
+        3, "Mixture components of the trajectory density.", integer_at_least(1), flag="--mep-components"
+    )
+    temperature: float = setting(
+        1.0, "Priority = rank ^ (1 / (temperature + 0.01)).", number_at_least(0), flag="--mep-temperature"
+    )
+    trajectories: int = setting(
+        2000, "Latest trajectories the curriculum fits the mixture on.", integer_at_least(2), flag="--mep-trajectories"
+    )
+    refit_every_episodes: int = setting(
+        1600,
+        "Episodes between fits of the mixture (one epoch of the paper).",
+        integer_at_least(1),
+        flag="--mep-refit-every",
+    )
 
 
 @dataclass(frozen=True)
@@ -195,6 +333,10 @@ class RunConfig:
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    mega: MegaConfig = field(default_factory=MegaConfig)
+    hgg: HggConfig = field(default_factory=HggConfig)
+    cher: CherConfig = field(default_factory=CherConfig)
+    mep: MepConfig = field(default_factory=MepConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     run_dir: Path | None = setting(None, "Run folder.", a_path(), unset="runs/<env>-<strategy>-s<seed>-<time>")
@@ -278,6 +420,21 @@ class RunConfig:
             raise ConfigError(
                 f"replay.capacity = {self.replay.capacity} holds less than one episode; "
                 f"allowed: at least {spec.max_episode_steps} transitions for {spec.env_id}"
+            )
+        if self.curriculum.strategy is Strategy.HGG and not spec.has_object:
+            raise ConfigError(
+                f"curriculum.strategy = hgg on {spec.env_id}, which has no object to place; allowed: a task with an "
+                "object (HGG matches tasks by where the object starts)"
+            )
+        if self.curriculum.strategy is Strategy.CHER and self.ddpg.batch_size % self.cher.picks_per_group:
+            raise ConfigError(
+                f"ddpg.batch_size = {self.ddpg.batch_size} is not a multiple of cher.picks_per_group = "
+                f"{self.cher.picks_per_group}; allowed: a batch of whole selection groups"
+            )
+        if self.cher.picks_per_group >= self.cher.candidates_per_group:
+            raise ConfigError(
+                f"cher.picks_per_group = {self.cher.picks_per_group}; allowed: fewer than cher.candidates_per_group "
+                f"= {self.cher.candidates_per_group} (CHER selects among its candidates)"
             )
         radius = self.curriculum.augmentation_radius
         if not 0.0 <= radius <= spec.distance_threshold:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -79,6 +79,9 @@ class PolicySnapshot:
     incarnation: int = 0
     """Which start of the learner broadcast it (milliseconds since the Unix epoch at that start): a restarted learner
     counts versions from its checkpoint, or from 1 without one, so (incarnation, version) is what increases."""
+    critic_weights: dict[str, np.ndarray] = field(default_factory=dict)
+    """The critic's state_dict as float32 arrays for strategies that value candidate goals where they are chosen
+    (MEGA and OMEGA at the actors, HGG at the curriculum); empty for the others, whose receivers never need it."""
 
     @property
     def order(self) -> tuple[int, int]:
@@ -87,14 +90,73 @@ class PolicySnapshot:
 
 
 @dataclass(frozen=True)
-class CurriculumState:
-    """What the curriculum publishes: exploration goals for the actors, augmentation goals for the learner."""
+class DensityGoals:
+    """DCRL's payload (Section IV): exploration goals for the actors, augmentation goals for the learner."""
 
-    version: int  # increases with every refit
-    epsilon: float  # alpha * exp(-2 p_s): probability that an actor replaces the task's goal
-    test_success: float  # the p_s that epsilon was computed from
     exploration_goals: np.ndarray  # (K, goal_dim) float32: top-ranked goals of B_ag u B_aug; K = 0 before a fit
     augmentation_goals: np.ndarray  # (M, goal_dim) float32: B_ag u B_aug, for transition augmentation
+
+
+@dataclass(frozen=True)
+class GoalCandidates:
+    """MEGA's and OMEGA's payload: achieved goals with their density, for the actor to rank by rarity and value.
+
+    The actor draws its candidates for an episode from `goals`, keeps those its critic values at `cutoff` or more at
+    the episode's first state, and pursues the rarest; OMEGA first keeps the task's own goal with probability
+    `desired_goal_weight` (its alpha) when that goal's value is above the cutoff too.
+    """
+
+    goals: np.ndarray  # (N, goal_dim) float32: achieved goals drawn from the curriculum's buffer; N = 0 before a fit
+    log_density: np.ndarray  # (N,) float32: log p_ag of each under the achieved-goal density model
+    cutoff: float  # the Q value below which a candidate counts as out of reach
+    desired_goal_weight: float  # OMEGA's alpha = 1 / max(beta + KL(p_dg || p_ag), 1); 0 for MEGA
+
+
+@dataclass(frozen=True)
+class MatchedTasks:
+    """HGG's payload: tasks (object start, desired goal) matched to hindsight goals of past trajectories.
+
+    An actor plays task j by placing the object at `object_starts[j]` with `desired_goals[j]` as the task's goal,
+    and pursues `goals[j]` (plus the goal noise) instead.
+    """
+
+    object_starts: np.ndarray  # (J, goal_dim) float32: the object's initial position of each task; J = 0 before one
+    desired_goals: np.ndarray  # (J, goal_dim) float32: each task's own desired goal
+    goals: np.ndarray  # (J, goal_dim) float32: the hindsight goal matched to each task
+
+
+@dataclass(frozen=True)
+class TrajectoryDensity:
+    """MEP's payload: a Gaussian mixture over flattened achieved-goal trajectories, for the learner's priorities.
+
+    log p(x) = logsumexp_k [log_offsets_k + log N(x; means_k, (L_k L_k^T)^-1)], L_k = precisions_cholesky_k, which
+    is scikit-learn's BayesianGaussianMixture.score_samples (its log offsets are not log weights: they hold the
+    variational expectations of the weights and precisions). Empty arrays (K = 0) before the first fit: the learner
+    then samples episodes uniformly.
+    """
+
+    weights: np.ndarray  # (K,) float32, sum 1: the posterior mean mixing weights (for logs)
+    log_offsets: np.ndarray  # (K,) float32: each component's additive log term of the variational score
+    means: np.ndarray  # (K, D) float32, D = (T + 1) * goal_dim
+    precisions_cholesky: np.ndarray  # (K, D, D) float32: upper Cholesky factors of the precision matrices
+
+
+CurriculumPayload = DensityGoals | GoalCandidates | MatchedTasks | TrajectoryDensity | None
+"""What a strategy adds to the curriculum message: one closed set of types, each with its own wire form."""
+
+
+@dataclass(frozen=True)
+class CurriculumState:
+    """What the curriculum publishes: the strategy's payload for actors and learner, with the success it saw.
+
+    `epsilon` is the probability that an actor pursues a goal other than the task's own: alpha exp(-2 p_s) for
+    DCRL, 0 for HER, CHER and MEP, 1 for MEGA and HGG, 1 - alpha for OMEGA (reported; the payload decides).
+    """
+
+    version: int  # increases with every refit
+    epsilon: float
+    test_success: float  # the p_s of the latest test results
+    payload: CurriculumPayload = None
 
 
 @dataclass(frozen=True)

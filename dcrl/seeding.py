@@ -39,3 +39,8 @@ def evaluation_rng(seed: int, evaluator_id: int = 0) -> np.random.Generator:
 
 def evaluation_env_seed(seed: int, evaluator_id: int = 0) -> int:
     return int(_child(seed, _EVALUATION, evaluator_id, 1).generate_state(1)[0])
+
+
+def curriculum_env_seed(seed: int) -> int:
+    """The seed of the curriculum's own env (HGG draws the tasks it matches from it)."""
+    return int(_child(seed, _CURRICULUM, 1).generate_state(1)[0])

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from dcrl import seeding
+from dcrl.agent.goals import make_goal_selector
 from dcrl.agent.policy import Policy
 from dcrl.agent.rollout import ExplorationNoise, run_episode
 from dcrl.checkpoint import load_checkpoint, snapshot_from_state, snapshot_state
@@ -49,6 +50,7 @@ class SerialTrainer:
         self.actor_rngs = [seeding.actor_rng(self.config.seed, i) for i in range(actors)]
         self.reset_seeds: list[int | None] = [seeding.actor_env_seed(self.config.seed, i) for i in range(actors)]
         self.noise = ExplorationNoise.from_config(self.config.actor)
+        self.goal_selector = make_goal_selector(self.config)
         self.snapshot = self.learner.snapshot()
         self.policy = Policy.from_snapshot(self.snapshot, task, self.config.ddpg)
         self.curriculum: CurriculumState = self.strategy.state()
@@ -82,6 +84,7 @@ class SerialTrainer:
                 self.actor_rngs[actor_id],
                 self.noise,
                 self.curriculum,
+                self.goal_selector,
                 actor_id=actor_id,
                 reset_seed=self.reset_seeds[actor_id],
             )
@@ -95,7 +98,7 @@ class SerialTrainer:
             self.loop.insert(episode, self.snapshot.version - episode.policy_version)
             self.strategy.observe_episode(episode)
         self.curriculum = self.strategy.state()
-        self.learner.set_augmentation_goals(self.curriculum.augmentation_goals)
+        self.learner.use_curriculum(self.curriculum)
 
     def train(self) -> None:
         """Every update the round is owed, in one bulk, then hand the actors the new policy."""
@@ -104,6 +107,7 @@ class SerialTrainer:
             self.loop.train(owed)
             self.snapshot = self.learner.snapshot()
             self.policy = Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg)
+            self.strategy.observe_policy(self.policy)
 
     def evaluate(self) -> EpochMetrics:
         """Test the actors' policy, tell the curriculum (epsilon follows the test success), close the epoch."""

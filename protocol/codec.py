@@ -16,7 +16,18 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from dcrl.data import CurriculumState, Episode, NormalizerStats, PolicySnapshot, TestResult
+from dcrl.data import (
+    CurriculumPayload,
+    CurriculumState,
+    DensityGoals,
+    Episode,
+    GoalCandidates,
+    MatchedTasks,
+    NormalizerStats,
+    PolicySnapshot,
+    TestResult,
+    TrajectoryDensity,
+)
 from dcrl.envs.tasks import TaskSpec
 
 from .messages import (
@@ -68,8 +79,16 @@ _EPISODE_FIELDS = (
     "actor_id",
     "sequence",
 )
-_POLICY_FIELDS = ("version", "incarnation", "actor_weights", "observation_stats", "goal_stats")
-_CURRICULUM_FIELDS = ("version", "epsilon", "test_success", "exploration_goals", "augmentation_goals")
+_POLICY_FIELDS = ("version", "incarnation", "actor_weights", "critic_weights", "observation_stats", "goal_stats")
+_CURRICULUM_FIELDS = ("version", "epsilon", "test_success", "payload")
+_PAYLOAD_FIELDS: dict[str, tuple[str, ...]] = {
+    "none": (),
+    "density_goals": ("exploration_goals", "augmentation_goals"),
+    "goal_candidates": ("goals", "log_density", "cutoff", "desired_goal_weight"),
+    "matched_tasks": ("object_starts", "desired_goals", "goals"),
+    "trajectory_density": ("weights", "log_offsets", "means", "precisions_cholesky"),
+}
+"""The closed set of curriculum payloads: `type` names one, and its map holds exactly these fields besides."""
 _TEST_RESULT_FIELDS = ("env_steps", "success_rate", "episodes", "policy_version")
 _STATUS_FIELDS = ("service", "instance", "wall_time", "counters")
 _METRICS_FIELDS = ("service", "instance", "env_steps", "values")
@@ -108,10 +127,8 @@ def encode_policy(snapshot: PolicySnapshot) -> bytes:
         {
             "version": int(snapshot.version),
             "incarnation": int(snapshot.incarnation),
-            "actor_weights": {
-                name: _encode_array(array, f"policy.actor_weights[{name!r}]")
-                for name, array in snapshot.actor_weights.items()
-            },
+            "actor_weights": _encode_weights(snapshot.actor_weights, "policy.actor_weights"),
+            "critic_weights": _encode_weights(snapshot.critic_weights, "policy.critic_weights"),
             "observation_stats": _encode_stats(snapshot.observation_stats, "policy.observation_stats"),
             "goal_stats": _encode_stats(snapshot.goal_stats, "policy.goal_stats"),
         },
@@ -125,10 +142,46 @@ def encode_curriculum(state: CurriculumState) -> bytes:
             "version": int(state.version),
             "epsilon": float(state.epsilon),
             "test_success": float(state.test_success),
-            "exploration_goals": _encode_array(state.exploration_goals, "curriculum.exploration_goals"),
-            "augmentation_goals": _encode_array(state.augmentation_goals, "curriculum.augmentation_goals"),
+            "payload": _encode_payload(state.payload),
         },
     )
+
+
+def _encode_payload(payload: CurriculumPayload) -> dict[str, Any]:
+    where = "curriculum.payload"
+    match payload:
+        case None:
+            return {"type": "none"}
+        case DensityGoals():
+            return {
+                "type": "density_goals",
+                "exploration_goals": _encode_array(payload.exploration_goals, f"{where}.exploration_goals"),
+                "augmentation_goals": _encode_array(payload.augmentation_goals, f"{where}.augmentation_goals"),
+            }
+        case GoalCandidates():
+            return {
+                "type": "goal_candidates",
+                "goals": _encode_array(payload.goals, f"{where}.goals"),
+                "log_density": _encode_array(payload.log_density, f"{where}.log_density"),
+                "cutoff": float(payload.cutoff),
+                "desired_goal_weight": float(payload.desired_goal_weight),
+            }
+        case MatchedTasks():
+            return {
+                "type": "matched_tasks",
+                "object_starts": _encode_array(payload.object_starts, f"{where}.object_starts"),
+                "desired_goals": _encode_array(payload.desired_goals, f"{where}.desired_goals"),
+                "goals": _encode_array(payload.goals, f"{where}.goals"),
+            }
+        case TrajectoryDensity():
+            return {
+                "type": "trajectory_density",
+                "weights": _encode_array(payload.weights, f"{where}.weights"),
+                "log_offsets": _encode_array(payload.log_offsets, f"{where}.log_offsets"),
+                "means": _encode_array(payload.means, f"{where}.means"),
+                "precisions_cholesky": _encode_array(payload.precisions_cholesky, f"{where}.precisions_cholesky"),
+            }
+    raise InvalidValueError(f"{where} of type {type(payload).__name__}; allowed: {', '.join(_PAYLOAD_FIELDS)}")
 
 
 def encode_test_result(result: TestResult) -> bytes:
@@ -196,6 +249,10 @@ def _encode_array(array: np.ndarray, where: str) -> dict[str, Any]:
     return {"dtype": WIRE_DTYPE, "shape": list(array.shape), "data": little_endian.tobytes()}
 
 
+def _encode_weights(weights: Mapping[str, np.ndarray], where: str) -> dict[str, Any]:
+    return {name: _encode_array(array, f"{where}[{name!r}]") for name, array in weights.items()}
+
+
 def _encode_stats(stats: NormalizerStats, where: str) -> dict[str, Any]:
     return {"mean": _encode_array(stats.mean, f"{where}.mean"), "std": _encode_array(stats.std, f"{where}.std")}
 
@@ -236,35 +293,25 @@ def decode_episode(payload: bytes, task: TaskSpec, limits: Limits = DEFAULT_LIMI
 
 
 def decode_policy(
-    payload: bytes, task: TaskSpec, template: WeightTemplate, limits: Limits = DEFAULT_LIMITS
+    payload: bytes,
+    task: TaskSpec,
+    template: WeightTemplate,
+    critic_template: WeightTemplate | None = None,
+    limits: Limits = DEFAULT_LIMITS,
 ) -> PolicySnapshot:
     """A PolicySnapshot whose weights have exactly the names and shapes of `template` (the receiving actor network's
-    state_dict), so a weight of the wrong architecture never reaches a policy."""
+    state_dict), so a weight of the wrong architecture never reaches a policy; its critic weights fit
+    `critic_template` when the receiver values goals, and are empty when it does not (None)."""
     fields = _open(payload, MessageKind.POLICY, _POLICY_FIELDS, limits)
     version = _integer(fields, "policy", "version", minimum=0)
     incarnation = _integer(fields, "policy", "incarnation", minimum=0)
-    weights = _mapping(fields["actor_weights"], "policy.actor_weights", limits.max_weight_tensors)
-    missing = sorted(set(template) - set(weights))
-    unexpected = sorted(set(weights) - set(template))
-    if missing or unexpected:
-        raise WeightMismatchError(
-            f"policy.actor_weights do not fit the receiving network: missing {missing}, unexpected {unexpected}; "
-            "the learner and the actors must build the actor with the same hidden_size and hidden_layers"
-        )
-    actor_weights: dict[str, np.ndarray] = {}
-    for name, expected_shape in template.items():
-        where = f"policy.actor_weights[{name!r}]"
-        array = _decode_array(weights[name], where, None, limits)
-        if array.shape != tuple(expected_shape):
-            raise WeightMismatchError(
-                f"{where} has shape {array.shape}; the receiving network needs {tuple(expected_shape)} "
-                "(same hidden_size and hidden_layers on learner and actors)"
-            )
-        actor_weights[name] = array
     return PolicySnapshot(
         version=version,
         incarnation=incarnation,
-        actor_weights=actor_weights,
+        actor_weights=_decode_weights(fields["actor_weights"], "policy.actor_weights", template, limits),
+        critic_weights=_decode_weights(
+            fields["critic_weights"], "policy.critic_weights", critic_template or {}, limits
+        ),
         observation_stats=_decode_stats(
             fields["observation_stats"], "policy.observation_stats", task.observation_dim, limits
         ),
@@ -272,24 +319,100 @@ def decode_policy(
     )
 
 
+def _decode_weights(value: Any, where: str, template: WeightTemplate, limits: Limits) -> dict[str, np.ndarray]:
+    weights = _mapping(value, where, limits.max_weight_tensors)
+    missing = sorted(set(template) - set(weights))
+    unexpected = sorted(set(weights) - set(template))
+    if missing or unexpected:
+        raise WeightMismatchError(
+            f"{where} do not fit the receiving network: missing {missing}, unexpected {unexpected}; the learner and "
+            "its receivers must build the networks with the same hidden_size and hidden_layers, and run the same "
+            "strategy (only strategies that value goals send the critic)"
+        )
+    decoded: dict[str, np.ndarray] = {}
+    for name, expected_shape in template.items():
+        array = _decode_array(weights[name], f"{where}[{name!r}]", None, limits)
+        if array.shape != tuple(expected_shape):
+            raise WeightMismatchError(
+                f"{where}[{name!r}] has shape {array.shape}; the receiving network needs {tuple(expected_shape)} "
+                "(same hidden_size and hidden_layers on learner and actors)"
+            )
+        decoded[name] = array
+    return decoded
+
+
 def decode_curriculum(payload: bytes, task: TaskSpec, limits: Limits = DEFAULT_LIMITS) -> CurriculumState:
-    """A CurriculumState: epsilon and test_success in [0, 1], at most `limits.max_goals` goals per array, every goal
-    inside the task's goal box (K = 0 rows before the first fit)."""
+    """A CurriculumState: epsilon and test_success in [0, 1], and one payload of the closed set `_PAYLOAD_FIELDS`
+    with exactly its fields: at most `limits.max_goals` goals per array, every goal inside the task's goal box, and
+    a trajectory density over the task's whole episodes."""
     fields = _open(payload, MessageKind.CURRICULUM, _CURRICULUM_FIELDS, limits)
-    goal_arrays = {}
-    for name in ("exploration_goals", "augmentation_goals"):
-        goals = _array(fields, name, (None, task.goal_dim), limits)
-        if goals.shape[0] > limits.max_goals:
-            raise TooLargeError(f"curriculum.{name} has {goals.shape[0]} goals; allowed: at most {limits.max_goals}")
-        _check_goal_box(f"curriculum.{name}", goals, task)
-        goal_arrays[name] = goals
     return CurriculumState(
         version=_integer(fields, "curriculum", "version", minimum=0),
         epsilon=_number(fields, "curriculum", "epsilon", 0.0, 1.0),
         test_success=_number(fields, "curriculum", "test_success", 0.0, 1.0),
-        exploration_goals=goal_arrays["exploration_goals"],
-        augmentation_goals=goal_arrays["augmentation_goals"],
+        payload=_decode_payload(fields["payload"], task, limits),
     )
+
+
+def _decode_payload(value: Any, task: TaskSpec, limits: Limits) -> CurriculumPayload:
+    where = "curriculum.payload"
+    if not isinstance(value, dict):
+        raise MalformedMessageError(f"{where} must be a map with a 'type', got {type(value).__name__}")
+    kind = value.get("type")
+    if not isinstance(kind, str) or kind not in _PAYLOAD_FIELDS:
+        shown = repr(kind)[:80]
+        raise InvalidValueError(f"{where}.type = {shown}; allowed: {', '.join(_PAYLOAD_FIELDS)}")
+    expected = {"type", *_PAYLOAD_FIELDS[kind]}
+    if set(value) != expected:
+        raise MalformedMessageError(
+            f"{where} of type {kind!r} has the fields {sorted(map(str, value))}; allowed: exactly {sorted(expected)}"
+        )
+    where = f"{where}[{kind}]"
+
+    def goals(name: str, rows: int | None = None) -> np.ndarray:
+        array = _decode_array(value[name], f"{where}.{name}", (rows, task.goal_dim), limits)
+        if array.shape[0] > limits.max_goals:
+            raise TooLargeError(f"{where}.{name} has {array.shape[0]} goals; allowed: at most {limits.max_goals}")
+        _check_goal_box(f"{where}.{name}", array, task)
+        return array
+
+    match kind:
+        case "none":
+            return None
+        case "density_goals":
+            return DensityGoals(
+                exploration_goals=goals("exploration_goals"), augmentation_goals=goals("augmentation_goals")
+            )
+        case "goal_candidates":
+            candidates = goals("goals")
+            log_density = _decode_array(value["log_density"], f"{where}.log_density", (candidates.shape[0],), limits)
+            return GoalCandidates(
+                goals=candidates,
+                log_density=log_density,
+                cutoff=_number(value, where, "cutoff", -math.inf, 0.0),
+                desired_goal_weight=_number(value, where, "desired_goal_weight", 0.0, 1.0),
+            )
+        case "matched_tasks":
+            starts = goals("object_starts")
+            rows = starts.shape[0]
+            return MatchedTasks(
+                object_starts=starts, desired_goals=goals("desired_goals", rows), goals=goals("goals", rows)
+            )
+        case _:  # "trajectory_density"
+            dim = (task.max_episode_steps + 1) * task.goal_dim
+            weights = _decode_array(value["weights"], f"{where}.weights", (None,), limits)
+            components = weights.shape[0]
+            _check_range(f"{where}.weights", weights, 0.0, 1.0)
+            if components and abs(float(weights.sum()) - 1.0) > 1e-3:
+                raise OutOfRangeError(f"{where}.weights sum to {float(weights.sum())}; allowed: 1 (a mixture)")
+            return TrajectoryDensity(
+                weights=weights,
+                log_offsets=_decode_array(value["log_offsets"], f"{where}.log_offsets", (components,), limits),
+                means=_decode_array(value["means"], f"{where}.means", (components, dim), limits),
+                precisions_cholesky=_decode_array(
+                    value["precisions_cholesky"], f"{where}.precisions_cholesky", (components, dim, dim), limits
+                ),
+            )
 
 
 def decode_test_result(payload: bytes, limits: Limits = DEFAULT_LIMITS) -> TestResult:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """The one wire schema this code writes and accepts. Any change to any message's fields bumps it (README: versions)."""
 
 
@@ -35,7 +35,7 @@ WeightTemplate = Mapping[str, tuple[int, ...]]
 
 
 def weight_template(weights: Mapping[str, np.ndarray]) -> dict[str, tuple[int, ...]]:
-    """The template of a set of weights, e.g. of `actor_weights_to_numpy(Actor(...))` built with the run's config."""
+    """The template of a set of weights, e.g. of `weights_to_numpy(Actor(...))` built with the run's config."""
     return {name: tuple(int(size) for size in array.shape) for name, array in weights.items()}
 
 

@@ -117,9 +117,9 @@ def test_cli_refuses_a_bad_value_before_starting():
 
 
 def test_cli_refuses_an_unknown_strategy_choice():
-    result = CliRunner().invoke(app, ["train", "--serial", "--strategy", "omega"])
+    result = CliRunner().invoke(app, ["train", "--serial", "--strategy", "sac"])
     assert result.exit_code == 2
-    assert "omega" in result.output and "dcrl" in result.output
+    assert "sac" in result.output and "omega" in result.output
 
 
 def test_torch_threads_are_the_cores_the_actors_leave_unless_given(monkeypatch):

@@ -335,7 +335,7 @@ def test_before_the_first_fit_the_state_is_empty():
     state = curriculum(episodes=9).state()
     assert state.version == 0
     assert state.epsilon == pytest.approx(0.5)  # no test yet: p_s = 0
-    for goals in (state.exploration_goals, state.augmentation_goals):
+    for goals in (state.payload.exploration_goals, state.payload.augmentation_goals):
         assert goals.shape == (0, 3) and goals.dtype == np.float32
 
 
@@ -353,11 +353,14 @@ def test_refits_at_the_first_chance_then_every_refit_interval():
 def test_a_fit_publishes_exploration_goals_from_b_ag_and_b_aug():
     strategy = curriculum()
     state = strategy.state()
-    assert state.exploration_goals.shape == (100, 3) and state.exploration_goals.dtype == np.float32
-    assert state.augmentation_goals.shape == (256 + 128, 3) and state.augmentation_goals.dtype == np.float32
-    assert rows_in(state.exploration_goals, state.augmentation_goals).all()
-    assert len(np.unique(state.exploration_goals, axis=0)) == 100
-    assert rows_in(state.augmentation_goals[:256], strategy.achieved_goal_buffer.goals()).all()  # B_ag
+    assert state.payload.exploration_goals.shape == (100, 3) and state.payload.exploration_goals.dtype == np.float32
+    assert (
+        state.payload.augmentation_goals.shape == (256 + 128, 3)
+        and state.payload.augmentation_goals.dtype == np.float32
+    )
+    assert rows_in(state.payload.exploration_goals, state.payload.augmentation_goals).all()
+    assert len(np.unique(state.payload.exploration_goals, axis=0)) == 100
+    assert rows_in(state.payload.augmentation_goals[:256], strategy.achieved_goal_buffer.goals()).all()  # B_ag
 
 
 def test_epsilon_follows_the_test_success_over_the_window():
@@ -416,22 +419,22 @@ def test_test_success_window_damps_noise_and_resumes_from_plain_data():
 
 def test_goal_exploration_off_gives_epsilon_zero():
     state = curriculum(goal_exploration=False).state()
-    assert state.epsilon == 0.0 and state.exploration_goals.shape == (100, 3)
+    assert state.epsilon == 0.0 and state.payload.exploration_goals.shape == (100, 3)
 
 
 def test_goal_augmentation_off_gives_no_augmented_goals():
     strategy = curriculum(goal_augmentation=False)
     state = strategy.state()
-    assert state.augmentation_goals.shape == (256, 3)
+    assert state.payload.augmentation_goals.shape == (256, 3)
     achieved = strategy.achieved_goal_buffer.goals()
-    assert rows_in(state.augmentation_goals, achieved).all()
-    assert rows_in(state.exploration_goals, achieved).all()
+    assert rows_in(state.payload.augmentation_goals, achieved).all()
+    assert rows_in(state.payload.exploration_goals, achieved).all()
 
 
 def test_transition_augmentation_off_gives_empty_augmentation_goals():
     state = curriculum(transition_augmentation=False).state()
-    assert state.augmentation_goals.shape == (0, 3) and state.augmentation_goals.dtype == np.float32
-    assert state.exploration_goals.shape == (100, 3)
+    assert state.payload.augmentation_goals.shape == (0, 3) and state.payload.augmentation_goals.dtype == np.float32
+    assert state.payload.exploration_goals.shape == (100, 3)
 
 
 def test_density_ranking_keeps_denser_goals_than_entropy_ranking():
@@ -441,11 +444,11 @@ def test_density_ranking_keeps_denser_goals_than_entropy_ranking():
     by_density = curriculum(episodes=40, ranking=Ranking.DENSITY, bandwidth=0.5)
     model = by_density.desired_model
     # Same seed and episodes: the same candidates, so Ours_D's top 100 are the densest of them.
-    candidates = by_density.state().augmentation_goals
-    np.testing.assert_array_equal(by_entropy.state().augmentation_goals, candidates)
-    entropy_density = model.density(by_entropy.state().exploration_goals)
-    density_density = model.density(by_density.state().exploration_goals)
-    left_out = model.density(candidates[~rows_in(candidates, by_density.state().exploration_goals)])
+    candidates = by_density.state().payload.augmentation_goals
+    np.testing.assert_array_equal(by_entropy.state().payload.augmentation_goals, candidates)
+    entropy_density = model.density(by_entropy.state().payload.exploration_goals)
+    density_density = model.density(by_density.state().payload.exploration_goals)
+    left_out = model.density(candidates[~rows_in(candidates, by_density.state().payload.exploration_goals)])
     assert density_density.min() >= left_out.max()
     assert density_density.mean() > entropy_density.mean()
     # Ours_E leaves out the centre: the densest candidates are not among its goals.
@@ -473,9 +476,9 @@ def test_achieved_goal_buffer_takes_a_spread_of_each_episodes_achieved_goals():
 
 def test_same_seed_gives_the_same_state():
     first, second, other = curriculum(seed=3).state(), curriculum(seed=3).state(), curriculum(seed=4).state()
-    np.testing.assert_array_equal(first.exploration_goals, second.exploration_goals)
-    np.testing.assert_array_equal(first.augmentation_goals, second.augmentation_goals)
-    assert not np.array_equal(first.augmentation_goals, other.augmentation_goals)
+    np.testing.assert_array_equal(first.payload.exploration_goals, second.payload.exploration_goals)
+    np.testing.assert_array_equal(first.payload.augmentation_goals, second.payload.augmentation_goals)
+    assert not np.array_equal(first.payload.augmentation_goals, other.payload.augmentation_goals)
 
 
 def test_a_malformed_episode_is_refused():
@@ -492,7 +495,7 @@ def test_no_curriculum_publishes_nothing():
     strategy.observe_test_success(0.25, 10)
     state = strategy.state()
     assert (state.version, state.epsilon, state.test_success) == (0, 0.0, 0.25)
-    assert state.exploration_goals.shape == (0, 3) and state.augmentation_goals.shape == (0, 3)
+    assert state.payload is None
 
 
 def test_make_goal_strategy_follows_the_config():
@@ -520,7 +523,7 @@ def test_a_curriculum_restored_from_its_state_dict_continues_exactly(tmp_path):
     restored.observe_test_success(0.5, 40)
     a, b = original.state(), restored.state()
     assert a.version == b.version and a.epsilon == b.epsilon == 0.5 * math.exp(-2 * 0.375)  # (10 + 20) / 80
-    np.testing.assert_array_equal(a.exploration_goals, b.exploration_goals)
-    np.testing.assert_array_equal(a.augmentation_goals, b.augmentation_goals)
+    np.testing.assert_array_equal(a.payload.exploration_goals, b.payload.exploration_goals)
+    np.testing.assert_array_equal(a.payload.augmentation_goals, b.payload.augmentation_goals)
     with pytest.raises(ValueError, match="strategy 'dcrl'.*'her'"):
         NoCurriculum(PUSH).load_state_dict(original.state_dict())

@@ -1,6 +1,5 @@
 """HGG: the trajectory pool, the cost w(i, j), the min-cost matching, D and the goal noise."""
 
-import dataclasses
 import itertools
 import math
 
@@ -13,7 +12,6 @@ from dcrl.checkpoint import load_checkpoint, save_atomically
 from dcrl.data import Episode
 from dcrl.services.curriculum import hgg
 from dcrl.services.curriculum.hgg import (
-    HggParameters,
     TrajectoryPool,
     hgg_cost_matrix,
     match_goals,
@@ -29,30 +27,6 @@ def _moving(start: float, steps: int = 3, goal_dim: int = 3) -> np.ndarray:
     trajectory = np.zeros((steps, goal_dim), dtype=np.float32)
     trajectory[:, 0] = start + np.linspace(0.0, 1.0, steps)
     return trajectory
-
-
-# --- HggParameters ----------------------------------------------------------------------------------------------
-
-
-def test_parameters_default_to_the_paper_and_refuse_bad_values():
-    parameters = HggParameters()
-    assert (parameters.pool_size, parameters.tasks_per_match, parameters.c, parameters.L) == (1000, 50, 3.0, 5.0)
-    assert (parameters.goal_noise, parameters.min_movement, parameters.max_distance_resets) == (0.05, 0.01, 1000)
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        parameters.c = 1.0  # type: ignore[misc]
-    for bad in (
-        {"pool_size": 0},
-        {"tasks_per_match": 2.5},
-        {"max_distance_resets": True},
-        {"L": 0.0},
-        {"c": -1.0},
-        {"goal_noise": math.nan},
-        {"min_movement": -0.1},
-    ):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            HggParameters(**bad)
-    with pytest.raises(ValueError, match="pool_size .* tasks_per_match"):
-        HggParameters(pool_size=10, tasks_per_match=50)
 
 
 # --- TrajectoryPool ---------------------------------------------------------------------------------------------

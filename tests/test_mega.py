@@ -1,6 +1,5 @@
 """MEGA and OMEGA: the achieved-goal KDE, the Q cutoff, OMEGA's alpha and KL, and the actor's goal choice."""
 
-import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +10,7 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 from sklearn.neighbors import KernelDensity
 
-from dcrl.agent.mega import MegaParameters, choose_mega_goal, choose_omega_goal
+from dcrl.agent.mega import choose_mega_goal, choose_omega_goal
 from dcrl.services.curriculum.achieved_density import (
     CutoffController,
     ZScoredKernelDensity,
@@ -334,28 +333,3 @@ def test_omega_keeps_the_desired_goal_with_probability_alpha_and_draws_once_per_
 def test_omega_refuses_an_alpha_outside_zero_one():
     with pytest.raises(ValueError, match="alpha"):
         choose_omega_goal(np.zeros(3), 0.0, np.ones(3), 1.5, -3.0, np.random.default_rng(0))
-
-
-# --- parameters ---------------------------------------------------------------------------------------------------
-
-
-def test_mega_parameters_hold_mrls_defaults_and_refuse_bad_values():
-    parameters = MegaParameters()
-    assert (parameters.candidates, parameters.bandwidth, parameters.kde_samples, parameters.kl_samples) == (
-        100,
-        0.1,
-        10_000,
-        1000,
-    )
-    assert (parameters.cutoff_start, parameters.beta, parameters.success_window) == (-3.0, -3.0, 10)
-    assert (parameters.lower_success, parameters.upper_success, parameters.initial_alpha) == (0.3, 0.7, 0.0)
-    for change, message in [
-        ({"candidates": 0}, "candidates"),
-        ({"bandwidth": -0.1}, "bandwidth"),
-        ({"kde_samples": 2.5}, "kde_samples"),
-        ({"beta": math.inf}, "beta"),
-        ({"lower_success": 0.8}, "lower < upper"),
-        ({"initial_alpha": 2.0}, "initial_alpha"),
-    ]:
-        with pytest.raises(ValueError, match=message):
-            dataclasses.replace(parameters, **change)

@@ -150,8 +150,37 @@ def curriculum_states(draw: st.DrawFn) -> CurriculumState:
         version=draw(VERSIONS),
         epsilon=draw(UNIT),
         test_success=draw(UNIT),
-        exploration_goals=draw(goals(draw(st.integers(0, 12)))),
-        augmentation_goals=draw(goals(draw(st.integers(0, 12)))),
+        payload=draw(curriculum_payloads()),
+    )
+
+
+@st.composite
+def curriculum_payloads(draw: st.DrawFn) -> data.CurriculumPayload:
+    """Every payload type of the closed set, with random sizes (0 rows included)."""
+    kind = draw(st.sampled_from(["none", "density", "candidates", "tasks", "mixture"]))
+    if kind == "none":
+        return None
+    if kind == "density":
+        return data.DensityGoals(draw(goals(draw(st.integers(0, 12)))), draw(goals(draw(st.integers(0, 12)))))
+    if kind == "candidates":
+        n = draw(st.integers(0, 12))
+        return data.GoalCandidates(
+            draw(goals(n)),
+            draw(float32_arrays((n,))),
+            draw(st.floats(-50.0, 0.0)),
+            draw(UNIT),
+        )
+    if kind == "tasks":
+        n = draw(st.integers(0, 12))
+        return data.MatchedTasks(draw(goals(n)), draw(goals(n)), draw(goals(n)))
+    components = draw(st.integers(0, 2))
+    dim = (TASK.max_episode_steps + 1) * TASK.goal_dim
+    weights = np.full(components, 1.0 / components, np.float32) if components else np.zeros(0, np.float32)
+    return data.TrajectoryDensity(
+        weights,
+        draw(float32_arrays((components,))),
+        draw(float32_arrays((components, dim))),
+        draw(float32_arrays((components, dim, dim))),
     )
 
 
@@ -187,7 +216,10 @@ def assert_same(decoded: Any, original: Any) -> None:
             for key in want:
                 assert got[key].shape == want[key].shape and got[key].dtype == np.float32
                 assert np.array_equal(got[key], want[key])
-        elif isinstance(want, NormalizerStats):
+        elif isinstance(
+            want, NormalizerStats | data.DensityGoals | data.GoalCandidates | data.MatchedTasks | data.TrajectoryDensity
+        ):
+            assert type(got) is type(want), name
             assert_same(got, want)
         else:
             assert got == want and type(got) is type(want), name
@@ -284,9 +316,11 @@ def test_fetch_episode_round_trip_and_size() -> None:
 
 
 def test_big_endian_float32_is_sent_little_endian() -> None:
-    state = CurriculumState(1, 0.5, 0.0, np.ones((2, 3), dtype=">f4"), np.zeros((0, 3), dtype=np.float32))
+    state = CurriculumState(
+        1, 0.5, 0.0, data.DensityGoals(np.ones((2, 3), dtype=">f4"), np.zeros((0, 3), dtype=np.float32))
+    )
     decoded = decode_curriculum(encode_curriculum(state), TASK)
-    assert decoded.exploration_goals.dtype == np.float32 and (decoded.exploration_goals == 1.0).all()
+    assert decoded.payload.exploration_goals.dtype == np.float32 and (decoded.payload.exploration_goals == 1.0).all()
 
 
 def test_weight_template_of_arrays() -> None:
@@ -300,7 +334,9 @@ def test_wire_bytes_are_the_documented_ones() -> None:
     """The README's worked example is exactly what the encoder writes."""
     readme = (Path(__file__).parents[1] / "protocol" / "README.md").read_text()
     documented = readme.split("Full hex: `", 1)[1].split("`", 1)[0].split()
-    state = CurriculumState(2, 0.25, 0.5, np.array([[1.25, 0.5, 0.375]], np.float32), np.zeros((0, 3), np.float32))
+    state = CurriculumState(
+        2, 0.25, 0.5, data.DensityGoals(np.array([[1.25, 0.5, 0.375]], np.float32), np.zeros((0, 3), np.float32))
+    )
     assert encode_curriculum(state).hex(" ").split() == documented
     payload = encode_test_result(data.TestResult(env_steps=5000, success_rate=0.5, episodes=10, policy_version=3))
     assert msgpack.unpackb(payload) == {
@@ -345,7 +381,7 @@ def tiny_snapshot() -> PolicySnapshot:
 
 
 def tiny_curriculum() -> CurriculumState:
-    return CurriculumState(3, 0.4, 0.2, np.zeros((4, 3), np.float32), np.ones((6, 3), np.float32))
+    return CurriculumState(3, 0.4, 0.2, data.DensityGoals(np.zeros((4, 3), np.float32), np.ones((6, 3), np.float32)))
 
 
 # One valid payload and its decoder per message kind, for the tests that apply to every kind.
@@ -365,6 +401,13 @@ KINDS = sorted(VALID)
 def changed(payload: bytes, **changes: Any) -> bytes:
     message = msgpack.unpackb(payload)
     message.update(changes)
+    return msgpack.packb(message)
+
+
+def changed_payload(payload: bytes, **changes: Any) -> bytes:
+    """A curriculum message whose payload map has `changes`."""
+    message = msgpack.unpackb(payload)
+    message["payload"].update(changes)
     return msgpack.packb(message)
 
 
@@ -672,7 +715,7 @@ def test_out_of_range_values() -> None:
         with pytest.raises(OutOfRangeError, match=f"episode.{field} has a goal outside"):
             decode_episode(changed(episode_payload, **{field: array_field(far)}), TASK)
     with pytest.raises(OutOfRangeError, match="augmentation_goals"):
-        decode_curriculum(changed(curriculum_payload, augmentation_goals=array_field(far[None])), TASK)
+        decode_curriculum(changed_payload(curriculum_payload, augmentation_goals=array_field(far[None])), TASK)
     zero_std = tiny_snapshot().goal_stats.std.copy()
     zero_std[0] = 0.0
     message = msgpack.unpackb(VALID["policy"][0])
@@ -684,10 +727,12 @@ def test_out_of_range_values() -> None:
 def test_oversized_arrays_and_collections() -> None:
     small = Limits(max_goals=5, max_array_elements=100, max_counters=3, max_text_chars=20, max_weight_tensors=3)
     with pytest.raises(TooLargeError, match="exploration_goals has 6 goals"):
-        decode_curriculum(changed(VALID["curriculum"][0], exploration_goals=array_field(np.zeros((6, 3)))), TASK, small)
+        decode_curriculum(
+            changed_payload(VALID["curriculum"][0], exploration_goals=array_field(np.zeros((6, 3)))), TASK, small
+        )
     with pytest.raises(TooLargeError, match="elements"):
         decode_curriculum(
-            changed(VALID["curriculum"][0], augmentation_goals=array_field(np.zeros((40, 3)))), TASK, small
+            changed_payload(VALID["curriculum"][0], augmentation_goals=array_field(np.zeros((40, 3)))), TASK, small
         )
     # A shape that claims 2**40 elements is refused before anything is allocated.
     huge = {"dtype": "<f4", "shape": [2**20, 2**20], "data": b""}
@@ -699,7 +744,7 @@ def test_oversized_arrays_and_collections() -> None:
     with pytest.raises(TooLargeError, match="entries"):
         decode_status(encode_status(Status("actor", "0", 0.0, {f"c{i}": 0.0 for i in range(4)})), small)
     with pytest.raises(TooLargeError, match="entries"):
-        decode_policy(VALID["policy"][0], TASK, TEMPLATE, small)
+        decode_policy(VALID["policy"][0], TASK, TEMPLATE, limits=small)
     with pytest.raises(TooLargeError):
         decode_stop(encode_stop(Stop("x" * 100)), small)
     with pytest.raises(TooLargeError, match="bytes"):
@@ -709,7 +754,9 @@ def test_oversized_arrays_and_collections() -> None:
 
 
 def test_default_goal_cap_is_ten_thousand() -> None:
-    state = CurriculumState(1, 0.1, 0.9, np.zeros((10_001, 3), np.float32), np.zeros((0, 3), np.float32))
+    state = CurriculumState(
+        1, 0.1, 0.9, data.DensityGoals(np.zeros((10_001, 3), np.float32), np.zeros((0, 3), np.float32))
+    )
     with pytest.raises(TooLargeError, match="10000"):
         decode_curriculum(encode_curriculum(state), TASK)
 

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from dcrl.agent.rollout import ExplorationNoise, choose_goal, evaluate, run_episode
-from dcrl.data import CurriculumState
+from dcrl.agent.goals import ExplorationGoals
+from dcrl.agent.rollout import ExplorationNoise, evaluate, run_episode
+from dcrl.data import CurriculumState, DensityGoals
 from dcrl.envs import make_env, task_spec
 
 
@@ -21,9 +22,12 @@ class ConstantPolicy:
 
 def curriculum(epsilon, goals):
     goals = np.asarray(goals, dtype=np.float32)
-    return CurriculumState(
-        version=1, epsilon=epsilon, test_success=0.0, exploration_goals=goals, augmentation_goals=goals
-    )
+    return CurriculumState(version=1, epsilon=epsilon, test_success=0.0, payload=DensityGoals(goals, goals))
+
+
+def choose_goal(task_goal, state, rng):
+    choice = ExplorationGoals().choose(np.zeros(25, np.float32), task_goal, state, ConstantPolicy([0, 0, 0, 0]), rng)
+    return choice.goal, choice.exploration
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +52,12 @@ def test_episode_records_what_the_learner_and_curriculum_need(env):
 def test_exploration_goal_replaces_the_task_goal_but_the_task_goal_is_kept(env):
     goal = [[1.3, 0.7, 0.42]]
     episode = run_episode(
-        env, ConstantPolicy([0, 0, 0, 0]), np.random.default_rng(0), ExplorationNoise(0.0, 0.0), curriculum(1.0, goal)
+        env,
+        ConstantPolicy([0, 0, 0, 0]),
+        np.random.default_rng(0),
+        ExplorationNoise(0.0, 0.0),
+        curriculum(1.0, goal),
+        ExplorationGoals(),
     )
     assert episode.exploration
     np.testing.assert_allclose(episode.goal, goal[0])
@@ -63,7 +72,8 @@ def test_goal_is_replaced_with_probability_epsilon():
     task_goal = np.zeros(3, np.float32)
     replaced = [choose_goal(task_goal, state, rng)[1] for _ in range(4000)]
     assert np.mean(replaced) == pytest.approx(0.3, abs=0.03)
-    assert choose_goal(task_goal, curriculum(0.0, [[1, 1, 1]]), rng) == (task_goal, False)
+    goal, replaced_now = choose_goal(task_goal, curriculum(0.0, [[1, 1, 1]]), rng)
+    assert goal is task_goal and replaced_now is False
     assert choose_goal(task_goal, curriculum(1.0, np.zeros((0, 3))), rng)[1] is False
 
 

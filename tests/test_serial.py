@@ -28,7 +28,7 @@ def first_transitions_and_weights(config: RunConfig):
     for episode in episodes:
         trainer.learner.add_episode(episode)
         trainer.strategy.observe_episode(episode)
-    trainer.learner.set_augmentation_goals(trainer.strategy.state().augmentation_goals)
+    trainer.learner.use_curriculum(trainer.strategy.state())
     for _ in range(10):
         trainer.learner.update()
     weights = {name: tensor.clone() for name, tensor in trainer.learner.ddpg.actor.state_dict().items()}
@@ -108,4 +108,4 @@ def test_her_strategy_never_replaces_goals():
     state = trainer.strategy.state()
     trainer.close()
     assert tally.episodes == 30 and tally.explorations == 0
-    assert state.epsilon == 0.0 and len(state.exploration_goals) == 0 and len(state.augmentation_goals) == 0
+    assert state.epsilon == 0.0 and state.payload is None

@@ -91,7 +91,7 @@ def test_new_weights_reach_the_actors_and_their_episodes_carry_the_version(peer)
 
 def test_curriculum_reaches_the_actors_and_the_learner(peer):
     services, monitor = peer
-    monitor.wait_for("a fitted curriculum", lambda: (monitor.counter("curriculum", "exploration_goals") or 0) > 0, 60)
+    monitor.wait_for("a fitted curriculum", lambda: (monitor.counter("curriculum", "goals_published") or 0) > 0, 60)
     version = monitor.counter("curriculum", "curriculum_version")
     monitor.wait_for(
         "the curriculum at both actors", lambda: (monitor.counter("actor", "curriculum_version") or -1) >= version, 30

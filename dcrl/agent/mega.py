@@ -31,60 +31,8 @@ this MEGA are therefore those of its goal selection on our learner, not a reprod
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
-
-
-@dataclass(frozen=True)
-class MegaParameters:
-    """MEGA's and OMEGA's numbers (mrl's defaults), curriculum side and actor side together."""
-
-    candidates: int = 100
-    """Achieved goals valued per episode."""
-    bandwidth: float = 0.1
-    """Gaussian kernel bandwidth on z-scored goals."""
-    kde_samples: int = 10_000
-    """Achieved goals the density is fitted on, at most."""
-    std_offset: float = 1e-4
-    """Added to each dimension's std before z-scoring."""
-    kl_samples: int = 1000
-    """Desired goals of one KL(p_dg || p_ag) estimate."""
-    cutoff_start: float = -3.0
-    """The initial and highest Q cutoff."""
-    cutoff_step: float = 1.0
-    """How far one move shifts the cutoff."""
-    success_window: int = 10
-    """Episodes whose intrinsic success moves the cutoff."""
-    lower_success: float = 0.3
-    """At or below this intrinsic success rate the cutoff rises (easier goals)."""
-    upper_success: float = 0.7
-    """At or above this intrinsic success rate the cutoff falls (harder goals)."""
-    beta: float = -3.0
-    """OMEGA's offset in alpha = 1 / max(beta + KL, 1)."""
-    initial_alpha: float = 0.0
-    """OMEGA's alpha before the first KL estimate (mrl: 0, pure MEGA)."""
-
-    def __post_init__(self) -> None:
-        for name in ("candidates", "kde_samples", "kl_samples", "success_window"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"MegaParameters.{name} = {value!r}; allowed: an integer >= 1")
-        for name in ("bandwidth", "std_offset", "cutoff_step"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"MegaParameters.{name} = {value!r}; allowed: a finite number > 0")
-        for name in ("cutoff_start", "beta"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value)):
-                raise ValueError(f"MegaParameters.{name} = {value!r}; allowed: a finite number")
-        if not 0.0 <= self.lower_success < self.upper_success <= 1.0:
-            raise ValueError(
-                f"MegaParameters success thresholds lower = {self.lower_success}, upper = {self.upper_success}; "
-                "allowed: 0 <= lower < upper <= 1"
-            )
-        if not 0.0 <= self.initial_alpha <= 1.0:  # also refuses NaN
-            raise ValueError(f"MegaParameters.initial_alpha = {self.initial_alpha}; allowed: within [0, 1]")
 
 
 def _check_finite_number(value: float, what: str) -> float:

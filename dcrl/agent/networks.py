@@ -73,28 +73,33 @@ class Critic(nn.Module):
         return self.net(inputs).squeeze(-1)
 
 
-def actor_weights_to_numpy(actor: Actor) -> dict[str, np.ndarray]:
-    """The actor's state_dict as float32 numpy copies on the host, for a `PolicySnapshot` (safe to send or keep).
+def weight_shapes(network: nn.Module) -> dict[str, tuple[int, ...]]:
+    """Names and shapes of a network's weights: what a policy message must carry for it, exactly."""
+    return {name: tuple(tensor.shape) for name, tensor in network.state_dict().items()}
+
+
+def weights_to_numpy(network: nn.Module) -> dict[str, np.ndarray]:
+    """A network's state_dict as float32 numpy copies on the host, for a `PolicySnapshot` (safe to send or keep).
 
     This is the only place a learner on a GPU copies weights to the host: once per broadcast, not per update.
     """
     return {
-        name: tensor.detach().to("cpu", torch.float32).numpy().copy() for name, tensor in actor.state_dict().items()
+        name: tensor.detach().to("cpu", torch.float32).numpy().copy() for name, tensor in network.state_dict().items()
     }
 
 
-def load_actor_weights(actor: Actor, weights: dict[str, np.ndarray]) -> None:
-    """Load float32 numpy weights from `actor_weights_to_numpy` into an actor of the same shape.
+def load_weights(network: nn.Module, weights: dict[str, np.ndarray]) -> None:
+    """Load float32 numpy weights from `weights_to_numpy` into a network of the same shape.
 
     torch's strict load is the one check of names and shapes here (a decoded policy message was checked against
     the receiving network's template at the edge already); its refusal gets the hint of what to change.
     """
     try:
-        actor.load_state_dict(
+        network.load_state_dict(
             {name: torch.from_numpy(np.asarray(array, dtype=np.float32)) for name, array in weights.items()}
         )
     except RuntimeError as error:
         raise ValueError(
-            f"actor weights do not fit this network ({' '.join(str(error).split())}); "
-            "build the actor with the learner's hidden_size and hidden_layers"
+            f"{type(network).__name__.lower()} weights do not fit this network ({' '.join(str(error).split())}); "
+            "build it with the learner's hidden_size and hidden_layers"
         ) from None

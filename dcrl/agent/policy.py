@@ -12,16 +12,50 @@ import torch
 from torch import nn
 from torch.nn.functional import linear
 
-from dcrl.agent.networks import MAX_ACTION, Actor, load_actor_weights
+from dcrl.agent.networks import MAX_ACTION, Actor, Critic, load_weights, weight_shapes
 from dcrl.agent.normalizer import normalize_with_stats
 from dcrl.config import DDPGConfig
 from dcrl.data import NormalizerStats, PolicySnapshot
 from dcrl.envs import TaskSpec
 
 
+def actor_network(task: TaskSpec, config: DDPGConfig) -> Actor:
+    """The run's actor network, untrained: what a snapshot's actor weights load into."""
+    return Actor(
+        task.observation_dim, task.goal_dim, task.action_dim, config.hidden_size, config.hidden_layers, MAX_ACTION
+    )
+
+
+def critic_network(task: TaskSpec, config: DDPGConfig) -> Critic:
+    """The run's critic network, untrained: what a snapshot's critic weights load into."""
+    return Critic(
+        task.observation_dim, task.goal_dim, task.action_dim, config.hidden_size, config.hidden_layers, MAX_ACTION
+    )
+
+
+def weight_templates(
+    task: TaskSpec, config: DDPGConfig, with_critic: bool
+) -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]] | None]:
+    """Names and shapes of the actor's weights, and of the critic's when the receiver values goals (else None):
+    exactly what a policy message must carry for this run's networks."""
+    critic = weight_shapes(critic_network(task, config)) if with_critic else None
+    return weight_shapes(actor_network(task, config)), critic
+
+
 class Policy:
-    def __init__(self, actor: Actor, snapshot: PolicySnapshot, task: TaskSpec, config: DDPGConfig) -> None:
+    """The acting policy pi(o, g) and, when the snapshot carries the critic, its value Q(o, g, pi(o, g))."""
+
+    def __init__(
+        self,
+        actor: Actor,
+        snapshot: PolicySnapshot,
+        task: TaskSpec,
+        config: DDPGConfig,
+        critic: Critic | None = None,
+    ) -> None:
         actor = actor.eval().requires_grad_(False)
+        self._actor = actor
+        self._critic = critic.eval().requires_grad_(False) if critic is not None else None
         self._version = snapshot.version
         self._observation_dim = task.observation_dim
         self._goal_dim = task.goal_dim
@@ -50,16 +84,13 @@ class Policy:
                     f"snapshot {name} statistics have shapes {stats.mean.shape} and {stats.std.shape}; "
                     f"{task.env_id} needs ({dim},): the snapshot comes from another task"
                 )
-        actor = Actor(
-            task.observation_dim,
-            task.goal_dim,
-            task.action_dim,
-            config.hidden_size,
-            config.hidden_layers,
-            max_action=MAX_ACTION,
-        )
-        load_actor_weights(actor, snapshot.actor_weights)
-        return cls(actor, snapshot, task, config)
+        actor = actor_network(task, config)
+        load_weights(actor, snapshot.actor_weights)
+        critic = None
+        if snapshot.critic_weights:
+            critic = critic_network(task, config)
+            load_weights(critic, snapshot.critic_weights)
+        return cls(actor, snapshot, task, config, critic)
 
     @property
     def version(self) -> int:
@@ -82,6 +113,29 @@ class Policy:
             weight, bias = self._layers[-1]
             action = self._max_action * torch.tanh(linear(hidden, weight, bias))
         return action[0].numpy()
+
+    @property
+    def has_value(self) -> bool:
+        return self._critic is not None
+
+    def value(self, observations: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Q(o, g, pi(o, g)) (N,) float32 for raw observations (N, obs_dim) and goals (N, goal_dim): how well the
+        policy expects to do from o when it pursues g (0 at the goal, about -1 / (1 - gamma) far from it)."""
+        if self._critic is None:
+            raise ValueError(
+                "this policy has no critic: the learner sends it only to strategies that value goals (mega, omega, hgg)"
+            )
+        if observations.ndim != 2 or goals.ndim != 2 or len(observations) != len(goals):
+            raise ValueError(
+                f"value needs (N, obs_dim) observations and (N, goal_dim) goals, got {observations.shape}"
+                f" and {goals.shape}"
+            )
+        observation = normalize_with_stats(observations, self._observation_stats, self._clip_raw, self._clip)
+        goal = normalize_with_stats(goals, self._goal_stats, self._clip_raw, self._clip)
+        with torch.inference_mode():
+            observation_tensor, goal_tensor = torch.from_numpy(observation), torch.from_numpy(goal)
+            action = self._actor(observation_tensor, goal_tensor)
+            return self._critic(observation_tensor, goal_tensor, action).numpy()
 
 
 def _float32_stats(stats: NormalizerStats) -> NormalizerStats:

@@ -6,22 +6,15 @@ No transport here: the actor service and the serial trainer both call `run_episo
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import gymnasium as gym
 import numpy as np
 
 from dcrl.config import ActorConfig
 from dcrl.data import CurriculumState, Episode
+from dcrl.envs import place_task
 
-
-class ActingPolicy(Protocol):
-    """A deterministic goal-conditioned policy: the learner's snapshot, or a scripted one in tests."""
-
-    @property
-    def version(self) -> int: ...
-
-    def act(self, observation: np.ndarray, goal: np.ndarray) -> np.ndarray: ...
+from .goals import ActingPolicy, GoalChoice, GoalSelector
 
 
 @dataclass(frozen=True)
@@ -43,37 +36,31 @@ class ExplorationNoise:
         return noisy.astype(np.float32)
 
 
-def choose_goal(
-    task_goal: np.ndarray, curriculum: CurriculumState | None, rng: np.random.Generator
-) -> tuple[np.ndarray, bool]:
-    """Section IV.C: with probability epsilon pursue an exploration goal instead of the task's own.
-
-    Returns the goal to pursue and whether it replaced the task's goal. Without exploration goals yet (before the
-    curriculum's first fit, or under `her`) the task's goal is kept.
-    """
-    if curriculum is None or len(curriculum.exploration_goals) == 0:
-        return task_goal, False
-    # Draw the coin every time so the random stream does not depend on epsilon being zero.
-    replace = rng.random() < curriculum.epsilon
-    index = int(rng.integers(len(curriculum.exploration_goals)))
-    if not replace:
-        return task_goal, False
-    return curriculum.exploration_goals[index].astype(np.float32), True
-
-
 def run_episode(
     env: gym.Env,
     policy: ActingPolicy,
     rng: np.random.Generator,
     noise: ExplorationNoise | None,
     curriculum: CurriculumState | None = None,
+    selector: GoalSelector | None = None,
     actor_id: int = 0,
     reset_seed: int | None = None,
 ) -> Episode:
-    """Roll out one whole episode; `noise=None` is a deterministic test episode on the task's own goal."""
+    """Roll out one whole episode; `noise=None` is a deterministic test episode on the task's own goal.
+
+    A training episode's goal is the `selector`'s choice (the task's own without one); a choice that places a task
+    (HGG) moves the object and the task's goal before the first action.
+    """
     observation, _ = env.reset(seed=reset_seed)
     task_goal = observation["desired_goal"].astype(np.float32)
-    goal, exploration = choose_goal(task_goal, curriculum, rng) if noise is not None else (task_goal, False)
+    choice = GoalChoice(task_goal, exploration=False)
+    if noise is not None and selector is not None:
+        choice = selector.choose(observation["observation"].astype(np.float32), task_goal, curriculum, policy, rng)
+    if choice.task is not None:
+        observation = place_task(env, choice.task.object_start, choice.task.desired_goal)
+        task_goal = observation["desired_goal"].astype(np.float32)
+    goal = choice.goal
+    exploration = choice.exploration
     if exploration:
         # The env computes reward and success against its own goal: point it at the one pursued.
         env.unwrapped.goal = goal.astype(np.float64).copy()  # type: ignore[attr-defined]

@@ -5,7 +5,16 @@ gymnasium-robotics and MuJoCo are imported by the first `make_env` (or `import d
 the paper's `dcrl/` ids with gymnasium.
 """
 
-from dcrl.envs.factory import RewardFunction, make_env, make_reward_function
+from dcrl.envs.factory import RewardFunction, make_env, make_reward_function, place_task
 from dcrl.envs.tasks import TASKS, TaskSpec, register_task, task_spec
 
-__all__ = ["TASKS", "RewardFunction", "TaskSpec", "make_env", "make_reward_function", "register_task", "task_spec"]
+__all__ = [
+    "TASKS",
+    "RewardFunction",
+    "TaskSpec",
+    "make_env",
+    "make_reward_function",
+    "place_task",
+    "register_task",
+    "task_spec",
+]

@@ -60,3 +60,22 @@ def make_reward_function(env_id: str) -> RewardFunction:
         return np.asarray(compute_reward(achieved_goal, desired_goal, None), dtype=np.float32)
 
     return reward
+
+
+def place_task(env: gym.Env, object_start: np.ndarray, desired_goal: np.ndarray) -> dict[str, np.ndarray]:
+    """Right after a reset, play another task: the object at `object_start` (x, y; z stays the table's) with goal
+    `desired_goal`. Returns the observation of the placed task. HGG plays the tasks its curriculum matched this way.
+
+    The object's orientation and the gripper stay as the reset left them, as in the authors' code, which draws the
+    task's start and goal itself and places them the same way.
+    """
+    fetch = env.unwrapped
+    if not getattr(fetch, "has_object", False):
+        raise ValueError(f"{env.spec.id if env.spec else 'this env'} has no object to place: HGG needs an object task")
+    utils, model, data = fetch._utils, fetch.model, fetch.data  # type: ignore[attr-defined]
+    qpos = utils.get_joint_qpos(model, data, "object0:joint").copy()
+    qpos[:2] = object_start[:2]
+    utils.set_joint_qpos(model, data, "object0:joint", qpos)
+    fetch.goal = np.asarray(desired_goal, dtype=np.float64).copy()  # type: ignore[attr-defined]
+    fetch._mujoco.mj_forward(model, data)  # type: ignore[attr-defined]
+    return fetch._get_obs()  # type: ignore[attr-defined]

@@ -33,6 +33,8 @@ class TaskSpec:
     """A box that holds every goal the task can produce or the robot can reach; used to validate messages."""
     source: str
     description: str
+    has_object: bool = True
+    """The achieved goal is an object's position (every Fetch task but Reach, whose achieved goal is the gripper)."""
 
 
 # The Fetch workspace: the robot base sits near x = 0.4 and the table top at z ~ 0.42; anything achieved or
@@ -65,6 +67,8 @@ def _fetch_task(
         goal_high=FETCH_GOAL_HIGH,
         source=source,
         description=description,
+        # A Fetch observation holds 10 numbers of the gripper, plus 15 of the object when there is one.
+        has_object=observation_dim > 10,
     )
 
 

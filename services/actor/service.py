@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from dcrl import seeding
-from dcrl.agent.networks import Actor, actor_weights_to_numpy
-from dcrl.agent.policy import Policy
+from dcrl.agent.goals import make_goal_selector
+from dcrl.agent.policy import Policy, weight_templates
 from dcrl.agent.rollout import ExplorationNoise, run_episode
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState
@@ -30,7 +30,6 @@ from dcrl.protocol import (
     EPISODE_QOS,
     Credits,
     Keys,
-    WeightTemplate,
     decode_credits,
     decode_curriculum,
     decode_policy,
@@ -51,15 +50,6 @@ CREDIT_WINDOW = 2
 """Episodes published but not yet inserted by the learner before this actor pauses (protocol README, `credits`)."""
 LOST_AFTER_SECONDS = 10.0
 """An episode the learner has not received this long after it was sent (while its credits keep coming) is lost."""
-
-
-def actor_weight_template(config: RunConfig) -> WeightTemplate:
-    """Names and shapes of the actor network's weights: what a policy message must carry, exactly."""
-    task = config.task
-    network = Actor(
-        task.observation_dim, task.goal_dim, task.action_dim, config.ddpg.hidden_size, config.ddpg.hidden_layers
-    )
-    return {name: tuple(array.shape) for name, array in actor_weights_to_numpy(network).items()}
 
 
 class CreditWindow:
@@ -140,7 +130,10 @@ class ActorService:
         self.rng = seeding.actor_rng(config.seed, actor_id)
         self.reset_seed: int | None = seeding.actor_env_seed(config.seed, actor_id)
         self.noise = ExplorationNoise.from_config(config.actor)
-        self.template = actor_weight_template(config)
+        self.template, self.critic_template = weight_templates(
+            self.task, config.ddpg, config.curriculum.strategy.values_goals
+        )
+        self.goal_selector = make_goal_selector(config)
         self.weights = runtime.latest_slot()
         self.curriculum_updates = runtime.latest_slot()
         self.credit_updates = runtime.latest_slot()
@@ -170,7 +163,9 @@ class ActorService:
         rejections = self.runtime.rejections
         message = self.weights.take()
         if message is not None:
-            snapshot = rejections.decode(lambda payload: decode_policy(payload, self.task, self.template), message)
+            snapshot = rejections.decode(
+                lambda payload: decode_policy(payload, self.task, self.template, self.critic_template), message
+            )
             # (incarnation, version) orders snapshots: a restarted learner's weights supersede the old learner's.
             if snapshot is not None and snapshot.order >= self.policy_order:
                 self.policy = Policy.from_snapshot(snapshot, self.task, self.config.ddpg)
@@ -218,6 +213,7 @@ class ActorService:
             self.rng,
             self.noise,
             self.curriculum,
+            self.goal_selector,
             actor_id=self.actor_id,
             reset_seed=self.reset_seed,
         )

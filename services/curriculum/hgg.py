@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -57,45 +56,6 @@ from dcrl.checkpoint import array_to_tensor
 # Elements of each (chunk, T+1, J) array built per chunk of trajectories in `hgg_cost_matrix`: 2**21 float64 are
 # 16 MiB, so P = 1000, T+1 = 51, J = 50 takes 2 chunks, at most about 50 MiB at once whatever P is.
 _CHUNK_ELEMENTS = 1 << 21
-
-
-@dataclass(frozen=True)
-class HggParameters:
-    """HGG's settings, defaults as in the paper and the authors' code.
-
-    pool_size: achieved-goal trajectories kept (the most recent ones). tasks_per_match: J, the tasks matched at once
-    (one cycle of 50 episodes). c: weight of the initial-state distance. L: the Lipschitz constant dividing the value
-    term. goal_noise: standard deviation of the Gaussian added to x and y of each matched goal (the Fetch tasks'
-    distance threshold, 0.05). min_movement: a trajectory enters the pool only if its last achieved goal lies more
-    than this far from its first. max_distance_resets: resets sampled to estimate D = max ||ag_0 - g*||.
-    """
-
-    pool_size: int = 1000
-    tasks_per_match: int = 50
-    c: float = 3.0
-    L: float = 5.0
-    goal_noise: float = 0.05
-    min_movement: float = 0.01
-    max_distance_resets: int = 1000
-
-    def __post_init__(self) -> None:
-        for name in ("pool_size", "tasks_per_match", "max_distance_resets"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"HggParameters.{name} must be an integer >= 1, got {value!r}")
-        if self.pool_size < self.tasks_per_match:
-            raise ValueError(
-                f"HggParameters.pool_size ({self.pool_size}) must be >= tasks_per_match ({self.tasks_per_match}): "
-                "each task is matched to a distinct trajectory of a full pool"
-            )
-        for name, positive in (("c", False), ("L", True), ("goal_noise", False), ("min_movement", False)):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value)) or value < 0 or (positive and value == 0):
-                allowed = "> 0" if positive else ">= 0"
-                raise ValueError(f"HggParameters.{name} must be a finite number {allowed}, got {value!r}")
-
-
-# --- The pool of achieved-goal trajectories ---------------------------------------------------------------------
 
 
 def _as_array(value: Any, dtype: type[np.generic]) -> np.ndarray:

@@ -9,10 +9,11 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from dcrl.agent.policy import Policy, weight_templates
 from dcrl.checkpoint import load_checkpoint, save_atomically
 from dcrl.config import RunConfig
-from dcrl.data import CurriculumState
-from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_test_result, encode_curriculum
+from dcrl.data import CurriculumPayload, CurriculumState, DensityGoals, GoalCandidates, MatchedTasks
+from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_policy, decode_test_result, encode_curriculum
 from dcrl.runs import CURRICULUM_CHECKPOINT
 from dcrl.services.runtime import Inbox, KeyedInbox, ServiceRuntime
 
@@ -37,6 +38,8 @@ class CurriculumService:
         # One queue per actor key, read in turn: a flood on one key cannot crowd out the real actors' episodes.
         self.episodes = KeyedInbox("curriculum episodes", capacity_per_key=256, max_keys=1024)
         self.test_results = Inbox("curriculum test results", capacity=256)
+        self.policies = runtime.latest_slot()
+        self.templates = weight_templates(self.task, config.ddpg, with_critic=True)
         self.episodes_seen = 0
         self.published: CurriculumState | None = None
         self.payload: bytes | None = None
@@ -61,6 +64,9 @@ class CurriculumService:
         self.runtime.subscribe(keys.all_episodes, self.episodes.callback)
         self.runtime.subscribe(keys.test_results, self.test_results.callback)
         self.runtime.serve_latest(keys.latest_curriculum, lambda: self.payload)
+        if self.config.curriculum.strategy.values_goals:
+            # HGG values its pool's trajectories with the learner's critic: the latest policy is all it needs.
+            self.runtime.subscribe(keys.policy, self.policies.callback)
         self.publish_if_changed()
 
     def step(self, wait: float) -> None:
@@ -72,6 +78,13 @@ class CurriculumService:
                 self.strategy.observe_episode(episode)
                 self.episodes_seen += 1
             message = self.episodes.get_nowait()
+        message = self.policies.take()
+        if message is not None:
+            snapshot = self.runtime.rejections.decode(
+                lambda payload: decode_policy(payload, self.task, *self.templates), message
+            )
+            if snapshot is not None:
+                self.strategy.observe_policy(Policy.from_snapshot(snapshot, self.task, self.config.ddpg))
         message = self.test_results.get_nowait()
         while message is not None:
             result = self.runtime.rejections.decode(decode_test_result, message)
@@ -98,7 +111,7 @@ class CurriculumService:
             "curriculum_version": float(state.version if state else 0),
             "epsilon": state.epsilon if state else 0.0,
             "test_success": state.test_success if state else 0.0,
-            "exploration_goals": float(len(state.exploration_goals) if state else 0),
+            "goals_published": float(published_goals(state.payload) if state else 0),
             "overflowed": float(self.episodes.overflowed + self.test_results.overflowed),
         }
 
@@ -120,3 +133,14 @@ def run_curriculum(
         runtime.publish_status(service.status())
     service.save_checkpoint()
     runtime.publish_status(service.status(), force=True)
+
+
+def published_goals(payload: CurriculumPayload) -> int:
+    """How many goals a payload offers the actors (the status counter `goals_published`)."""
+    match payload:
+        case DensityGoals():
+            return len(payload.exploration_goals)
+        case GoalCandidates() | MatchedTasks():
+            return len(payload.goals)
+        case _:
+            return 0

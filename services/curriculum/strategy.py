@@ -11,11 +11,13 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from dcrl import seeding
+from dcrl.agent.policy import Policy
 from dcrl.checkpoint import array_to_tensor, tensor_to_array
 from dcrl.config import CurriculumConfig, RunConfig, Strategy
-from dcrl.data import CurriculumState, Episode
+from dcrl.data import CurriculumState, DensityGoals, Episode
 from dcrl.envs import TaskSpec
 
+from .baselines import MatchingCurriculum, RarestGoalCurriculum, TrajectoryRarityCurriculum
 from .buffers import GoalBuffer
 from .density import GoalDensityModel
 from .selection import (
@@ -36,6 +38,10 @@ class GoalStrategy(Protocol):
 
     def observe_test_success(self, success_rate: float, episodes: int) -> None:
         """Take in one test result: the success rate on the task's own goals over `episodes` test episodes."""
+        ...
+
+    def observe_policy(self, policy: Policy) -> None:
+        """Take in the learner's newest policy (HGG values its trajectories with the critic; others ignore it)."""
         ...
 
     def state(self) -> CurriculumState:
@@ -116,6 +122,9 @@ class DensityCurriculum:
     def observe_test_success(self, success_rate: float, episodes: int) -> None:
         self.test_success_window.add(_check_success_rate(success_rate), episodes)
 
+    def observe_policy(self, policy: Policy) -> None:
+        """DCRL's densities need no value function."""
+
     @property
     def test_success(self) -> float:
         """p_s: the success over the window (0 before any test: every task goal is taken to fail, epsilon = alpha)."""
@@ -132,8 +141,7 @@ class DensityCurriculum:
             version=self.version,
             epsilon=epsilon,
             test_success=self.test_success,
-            exploration_goals=self.exploration_goals.copy(),
-            augmentation_goals=augmentation_goals,
+            payload=DensityGoals(self.exploration_goals.copy(), augmentation_goals),
         )
 
     def state_dict(self) -> dict[str, Any]:
@@ -212,14 +220,21 @@ class DensityCurriculum:
 
 
 class NoCurriculum:
-    """Strategy `her`: DDPG + HER on the task's own goals; no exploration goals, no augmentation goals."""
+    """Strategies `her` and `cher`: the task's own goals, nothing for the learner (CHER acts on replay batches only).
 
-    def __init__(self, task: TaskSpec) -> None:
+    It only reports the latest test success.
+    """
+
+    def __init__(self, task: TaskSpec, strategy: Strategy = Strategy.HER) -> None:
         self.task = task
+        self.strategy = strategy
         self.test_success = 0.0
 
     def observe_episode(self, episode: Episode) -> None:
         """HER needs nothing from the curriculum, so an episode changes nothing here."""
+
+    def observe_policy(self, policy: Policy) -> None:
+        """Nothing to value."""
 
     def observe_test_success(self, success_rate: float, episodes: int) -> None:
         """HER has no epsilon: p_s is only reported, as the latest result's rate."""
@@ -228,19 +243,13 @@ class NoCurriculum:
         self.test_success = _check_success_rate(success_rate)
 
     def state(self) -> CurriculumState:
-        return CurriculumState(
-            version=0,
-            epsilon=0.0,
-            test_success=self.test_success,
-            exploration_goals=_no_goals(self.task.goal_dim),
-            augmentation_goals=_no_goals(self.task.goal_dim),
-        )
+        return CurriculumState(version=0, epsilon=0.0, test_success=self.test_success)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"strategy": Strategy.HER.value, "test_success": self.test_success}
+        return {"strategy": self.strategy.value, "test_success": self.test_success}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        _check_strategy(state, Strategy.HER)
+        _check_strategy(state, self.strategy)
         self.test_success = _check_success_rate(float(state["test_success"]))
 
 
@@ -257,7 +266,13 @@ def make_goal_strategy(config: RunConfig) -> GoalStrategy:
     match config.curriculum.strategy:
         case Strategy.DCRL:
             return DensityCurriculum(config.curriculum, config.task, config.alpha, config.seed)
-        case Strategy.HER:
-            return NoCurriculum(config.task)
+        case Strategy.HER | Strategy.CHER:
+            return NoCurriculum(config.task, config.curriculum.strategy)
+        case Strategy.MEGA | Strategy.OMEGA:
+            return RarestGoalCurriculum(config)
+        case Strategy.HGG:
+            return MatchingCurriculum(config)
+        case Strategy.MEP:
+            return TrajectoryRarityCurriculum(config)
         case other:
             raise ValueError(f"unknown strategy {other!r}; allowed: {', '.join(s.value for s in Strategy)}")

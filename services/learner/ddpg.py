@@ -25,7 +25,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from dcrl.agent.networks import MAX_ACTION, Actor, Critic, actor_weights_to_numpy, init_weights
+from dcrl.agent.networks import MAX_ACTION, Actor, Critic, init_weights, weights_to_numpy
 from dcrl.agent.normalizer import RunningNormalizer
 from dcrl.config import DDPGConfig
 from dcrl.data import Episode, PolicySnapshot
@@ -203,10 +203,12 @@ class DDPG:
         normalized_goal = torch.from_numpy(self.goal_normalizer.normalize(goal)).to(self.device)
         return self.actor(normalized_observation, normalized_goal).cpu().numpy()
 
-    def snapshot(self, version: int) -> PolicySnapshot:
+    def snapshot(self, version: int, with_critic: bool = False) -> PolicySnapshot:
+        """The acting policy; `with_critic` adds the online critic, for strategies that value candidate goals."""
         return PolicySnapshot(
             version=version,
-            actor_weights=actor_weights_to_numpy(self.actor),
+            actor_weights=weights_to_numpy(self.actor),
+            critic_weights=weights_to_numpy(self.critic) if with_critic else {},
             observation_stats=self.observation_normalizer.stats(),
             goal_stats=self.goal_normalizer.stats(),
         )

@@ -14,14 +14,17 @@ import numpy as np
 import torch
 
 from dcrl import seeding
-from dcrl.checkpoint import load_checkpoint, save_atomically
+from dcrl.checkpoint import arrays_to_tensors, load_checkpoint, save_atomically, tensors_to_arrays
 from dcrl.config import RunConfig, Strategy
-from dcrl.data import Episode, PolicySnapshot
+from dcrl.data import CurriculumState, DensityGoals, Episode, PolicySnapshot, TrajectoryDensity
 from dcrl.envs import RewardFunction
+from dcrl.services.curriculum.trajectory_density import trajectory_features
 
+from .cher import CherParameters
 from .ddpg import DDPG, UpdateMetrics, mean_metrics
+from .priorities import EpisodePriorities
 from .replay import EpisodeReplayBuffer
-from .sampling import TransitionBatch, sample_training_chunk
+from .sampling import TransitionBatch, sample_selected_chunk, sample_training_chunk
 
 CHECKPOINT_FORMAT = 1
 
@@ -52,6 +55,20 @@ class Learner:
         # turns it off (Section V, "w/o TA").
         curriculum = self.config.curriculum
         self.transition_augmentation = curriculum.strategy is Strategy.DCRL and curriculum.transition_augmentation
+        # The learner's two extension points besides transition augmentation: which episodes transitions are drawn
+        # from (MEP's priorities) and which drawn transitions a batch keeps (CHER's selection).
+        self.priorities = (
+            EpisodePriorities(self.buffer.capacity_episodes, self.config.mep.temperature)
+            if curriculum.strategy is Strategy.MEP
+            else None
+        )
+        cher = self.config.cher
+        self.selection = (
+            CherParameters(cher.candidates_per_group, cher.picks_per_group, cher.samples_per_pick, cher.lambda_base)
+            if curriculum.strategy is Strategy.CHER
+            else None
+        )
+        self.learning_step = 0  # batches drawn since the epoch began: CHER's lambda schedule restarts each epoch
         self.samples_drawn = 0
         self.snapshots_taken = 0
 
@@ -61,8 +78,34 @@ class Learner:
 
     def add_episode(self, episode: Episode) -> None:
         """Store a finished episode and update the normalizers with it (baselines' store_episode)."""
+        slot = self.buffer.episodes_inserted % self.buffer.capacity_episodes
         self.buffer.add(episode)  # validates first, so a refused episode leaves the normalizers untouched
         self.ddpg.update_normalizers(episode)
+        if self.priorities is not None:
+            self.priorities.score(np.array([slot]), trajectory_features(episode.achieved_goal[None]))
+
+    def use_curriculum(self, state: CurriculumState) -> None:
+        """Take what the curriculum's latest message holds for the learner: DCRL's augmentation goals, MEP's
+        trajectory density (every stored episode is scored anew under it); other payloads hold nothing for it."""
+        payload = state.payload
+        if isinstance(payload, DensityGoals):
+            self.set_augmentation_goals(payload.augmentation_goals)
+        elif isinstance(payload, TrajectoryDensity) and self.priorities is not None and len(payload.weights):
+            self.priorities.set_model(payload)
+            stored = self.buffer.episodes_stored
+            if stored:
+                self.priorities.score(np.arange(stored), trajectory_features(self.buffer.achieved_goal[:stored]))
+
+    @property
+    def prioritized_episodes(self) -> int:
+        """Stored episodes that MEP's priorities rank under a mixture (0 before its first, and for other strategies)."""
+        if self.priorities is None or not self.priorities.has_model:
+            return 0
+        return self.buffer.episodes_stored
+
+    def start_epoch(self) -> None:
+        """A new epoch begins (after an evaluation): CHER's lambda starts again from 1."""
+        self.learning_step = 0
 
     def set_augmentation_goals(self, goals: np.ndarray) -> None:
         """Replace the goals of transition augmentation with the curriculum's B_ag u B_aug (M, goal_dim)."""
@@ -87,6 +130,21 @@ class Learner:
         """The next n training batches as one chunk of rows (see `sample_training_chunk`)."""
         if len(self.buffer) == 0:
             raise RuntimeError("the learner has no transitions yet: add episodes before sampling or updating")
+        probability = self.priorities.probabilities(self.buffer.episodes_stored) if self.priorities else None
+        first_step = self.learning_step
+        self.learning_step += n
+        if self.selection is not None:
+            return sample_selected_chunk(
+                self.buffer,
+                n,
+                self.config.ddpg.batch_size,
+                self.config.replay.relabel_probability,
+                self.selection,
+                first_step,
+                self.reward_fn,
+                self.rng,
+                probability,
+            )
         return sample_training_chunk(
             self.buffer,
             n,
@@ -96,6 +154,7 @@ class Learner:
             self.augmented_per_batch,
             self.reward_fn,
             self.rng,
+            probability,
         )
 
     def sample_batch(self) -> TransitionBatch:
@@ -136,7 +195,7 @@ class Learner:
     def snapshot(self) -> PolicySnapshot:
         """The current policy; its version is the number of snapshots taken so far, this one included (1, 2, ...)."""
         self.snapshots_taken += 1
-        return self.ddpg.snapshot(self.snapshots_taken)
+        return self.ddpg.snapshot(self.snapshots_taken, with_critic=self.config.curriculum.strategy.values_goals)
 
     def state_dict(self, include_replay: bool = True) -> dict[str, Any]:
         """Everything needed to resume, as tensors and plain values (loadable with torch.load(weights_only=True))."""
@@ -148,6 +207,8 @@ class Learner:
             "samples_drawn": self.samples_drawn,
             "snapshots_taken": self.snapshots_taken,
             "augmentation_goals": torch.from_numpy(self.augmentation_goals),
+            "learning_step": self.learning_step,
+            "priorities": arrays_to_tensors(self.priorities.state_dict()) if self.priorities is not None else None,
             "replay": self.buffer.state_dict() if include_replay else None,
         }
 
@@ -171,6 +232,9 @@ class Learner:
         self.samples_drawn = int(state["samples_drawn"])
         self.snapshots_taken = int(state["snapshots_taken"])
         self.augmentation_goals = state["augmentation_goals"].numpy().copy()
+        self.learning_step = int(state.get("learning_step", 0))  # absent from checkpoints before CHER
+        if self.priorities is not None and state.get("priorities") is not None:
+            self.priorities.load_state_dict(tensors_to_arrays(state["priorities"]))
         if state["replay"] is not None:
             self.buffer.load_state_dict(state["replay"])
 

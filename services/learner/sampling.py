@@ -19,6 +19,7 @@ import numpy as np
 
 from dcrl.envs import RewardFunction
 
+from .cher import CherParameters
 from .replay import EpisodeReplayBuffer
 
 
@@ -51,11 +52,21 @@ class TransitionBatch:
 
 
 def sample_transition_indices(
-    buffer: EpisodeReplayBuffer, n: int, rng: np.random.Generator
+    buffer: EpisodeReplayBuffer, n: int, rng: np.random.Generator, episode_probability: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(episode, step) of n transitions drawn uniformly, with replacement, from the stored ones."""
+    """(episode, step) of n transitions drawn with replacement from the stored ones: uniformly, or with the episode
+    drawn by `episode_probability` (one per stored episode: MEP's priorities) and its step uniformly."""
     if len(buffer) == 0:
         raise ValueError("the replay buffer is empty: add at least one episode before sampling")
+    if episode_probability is not None:
+        if episode_probability.shape != (buffer.episodes_stored,):
+            raise ValueError(
+                f"episode_probability has shape {episode_probability.shape}; it needs one entry per stored episode "
+                f"({buffer.episodes_stored},)"
+            )
+        cdf = np.cumsum(episode_probability)
+        episode = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(cdf) - 1)
+        return episode, rng.integers(0, buffer.steps_per_episode, size=n)
     # One draw over the flat transition index e * T + t: every stored transition is equally likely.
     transition = rng.integers(0, len(buffer), size=n)
     episode, step = np.divmod(transition, buffer.steps_per_episode)
@@ -175,15 +186,17 @@ def sample_training_chunk(
     augmented: int,
     reward_fn: RewardFunction,
     rng: np.random.Generator,
+    episode_probability: np.ndarray | None = None,
 ) -> TransitionBatch:
     """The batches of `sample_training_batches` as one batch of batches * (batch_size + augmented) rows, in order.
 
     A learner on a GPU copies the whole chunk to the device at once and slices its batches there.
+    `episode_probability` (MEP) weighs the episodes transitions are drawn from (see `sample_transition_indices`).
     """
     if augmented > 0:
         _check_goals(augmentation_goals, buffer)
     per_batch = batch_size + augmented
-    episode, step = sample_transition_indices(buffer, batches * per_batch, rng)
+    episode, step = sample_transition_indices(buffer, batches * per_batch, rng, episode_probability)
     goal = np.empty((batches, per_batch, buffer.goal.shape[1]), dtype=np.float32)
     her_episode = episode.reshape(batches, per_batch)[:, :batch_size].ravel()
     her_step = step.reshape(batches, per_batch)[:, :batch_size].ravel()
@@ -194,6 +207,42 @@ def sample_training_chunk(
             rng.integers(0, augmentation_goals.shape[0], size=(batches, augmented)), axis=0
         )
     return gather_transitions(buffer, episode, step, goal.reshape(batches * per_batch, -1), reward_fn)
+
+
+def sample_selected_chunk(
+    buffer: EpisodeReplayBuffer,
+    batches: int,
+    batch_size: int,
+    relabel_probability: float,
+    selection: CherParameters,
+    first_learning_step: int,
+    reward_fn: RewardFunction,
+    rng: np.random.Generator,
+    episode_probability: np.ndarray | None = None,
+) -> TransitionBatch:
+    """CHER's batches: each batch_size transitions selected from HER-relabeled candidates, one chunk, in order.
+
+    Batch b is batch_size / picks_per_group independent groups, each picks_per_group transitions out of
+    candidates_per_group candidates drawn and relabeled as `sample_her_batch` draws them; its selection weighs
+    proximity by lambda at learning step `first_learning_step + b`. The rewards are computed for the kept
+    transitions only. Only kept transitions count as samples for the samples-per-insert ratio: the candidates that
+    are looked at and dropped are the selection's cost, not training samples.
+    """
+    groups_per_batch = selection.groups_for(batch_size)
+    candidates = selection.candidates_per_group
+    groups = batches * groups_per_batch
+    episode, step = sample_transition_indices(buffer, groups * candidates, rng, episode_probability)
+    goal = her_future_goals(buffer.achieved_goal, buffer.goal, episode, step, relabel_probability, rng)
+    # The achieved goal of each candidate's own state (row t), which CHER's proximity term measures against.
+    achieved = buffer.achieved_goal_rows.take(episode * (buffer.steps_per_episode + 1) + step, axis=0)
+    goal_dim = goal.shape[1]
+    goal_groups = goal.reshape(batches, groups_per_batch, candidates, goal_dim)
+    achieved_groups = achieved.reshape(batches, groups_per_batch, candidates, goal_dim)
+    kept = np.empty((batches, groups_per_batch, selection.picks_per_group), dtype=np.int64)
+    for b in range(batches):  # lambda is one number per batch; each call is vectorized over the batch's groups
+        kept[b] = selection.select(goal_groups[b], achieved_groups[b], first_learning_step + b, rng)
+    rows = (np.arange(groups).reshape(batches, groups_per_batch, 1) * candidates + kept).ravel()
+    return gather_transitions(buffer, episode[rows], step[rows], goal[rows], reward_fn)
 
 
 def _check_goals(goals: np.ndarray, buffer: EpisodeReplayBuffer) -> None:

@@ -108,7 +108,7 @@ class LearnerService:
             state = self.runtime.rejections.decode(lambda payload: decode_curriculum(payload, self.task), update)
             if state is not None:
                 self.curriculum = state
-                self.loop.learner.set_augmentation_goals(state.augmentation_goals)
+                self.loop.learner.use_curriculum(state)
 
     def _accept(self, message: Received) -> None:
         try:
@@ -199,12 +199,17 @@ class LearnerService:
             "policy_lag": loop.tally.mean_policy_lag,
             "test_success": loop.test_success,
             "epsilon": self.curriculum.epsilon if self.curriculum is not None else 0.0,
+            "curriculum_version": float(self.curriculum.version) if self.curriculum is not None else -1.0,
+            "exploration_fraction": loop.tally.explorations / max(loop.tally.episodes, 1),
+            "prioritized_episodes": float(loop.learner.prioritized_episodes),
             "pending_episodes": float(self.ledger.pending_count() + len(self.episodes)),
             "overflowed": float(self.episodes.overflowed + self.ledger.overflowed),
             "episodes_lost": float(self.ledger.lost),
             "stalled_seconds": self.stalled_seconds(),
             "incarnation": float(self.incarnation),
             "total_env_steps": float(self.config.schedule.total_env_steps),
+            # The open epoch's mean critic loss, once it has an update (a status value must be finite).
+            **({"critic_loss": loop.tally.critic_loss / loop.tally.updates} if loop.tally.updates else {}),
         }
 
     def stalled_seconds(self) -> float:
