@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dcrl.envs import TaskSpec
+_EPISODE_ARRAYS = ("observation", "achieved_goal", "action", "goal", "desired_goal")
 
 
 @dataclass(frozen=True)
@@ -33,28 +33,41 @@ class Episode:
     def length(self) -> int:
         return int(self.action.shape[0])
 
-    def check(self, spec: TaskSpec) -> None:
-        """Raise ValueError unless every array has the task's shape, float32 dtype and finite values."""
-        steps = self.length
-        expected = {
-            "observation": (steps + 1, spec.observation_dim),
-            "achieved_goal": (steps + 1, spec.goal_dim),
-            "action": (steps, spec.action_dim),
-            "goal": (spec.goal_dim,),
-            "desired_goal": (spec.goal_dim,),
-        }
-        if not 1 <= steps <= spec.max_episode_steps:
-            raise ValueError(f"episode has {steps} steps; {spec.env_id} allows 1 to {spec.max_episode_steps}")
-        for name, shape in expected.items():
+    def __post_init__(self) -> None:
+        """Refuse what is no episode of any task: arrays that are not float32, hold NaN or infinity, or disagree on
+        T (rows of action, observation and achieved goal) or on the goal's width (achieved, pursued and desired).
+
+        Whether the dimensions are the task's is for the edge to check, where an episode arrives from elsewhere
+        (`dcrl.protocol.decode_episode`); an episode built in this process comes from an env of the run's task.
+        """
+        for name in _EPISODE_ARRAYS:
             array = getattr(self, name)
             if not isinstance(array, np.ndarray) or array.dtype != np.float32:
-                raise ValueError(f"episode.{name} must be a float32 array, got {type(array).__name__}")
-            if array.shape != shape:
-                raise ValueError(f"episode.{name} has shape {array.shape}; {spec.env_id} needs {shape}")
-            if not np.isfinite(array).all():
-                raise ValueError(f"episode.{name} holds NaN or inf")
-        if self.policy_version < 0:
-            raise ValueError(f"episode.policy_version must be >= 0, got {self.policy_version}")
+                found = array.dtype if isinstance(array, np.ndarray) else type(array).__name__
+                raise ValueError(f"episode.{name} must be a float32 numpy array, got {found}")
+        if self.action.ndim != 2:
+            raise ValueError(f"episode.action has shape {self.action.shape}; an episode needs (steps, action_dim)")
+        steps = self.length
+        if steps < 1:
+            raise ValueError(f"episode.action has {steps} rows (steps); an episode has at least 1")
+        for name in ("observation", "achieved_goal"):
+            array = getattr(self, name)
+            if array.ndim != 2 or array.shape[0] != steps + 1:
+                raise ValueError(
+                    f"episode.{name} has shape {array.shape}; an episode of {steps} steps needs {steps + 1} rows "
+                    "(the state before each action and the final one)"
+                )
+        goal_dim = self.achieved_goal.shape[1]
+        for name in ("goal", "desired_goal"):
+            array = getattr(self, name)
+            if array.shape != (goal_dim,):
+                raise ValueError(
+                    f"episode.{name} has shape {array.shape}; its achieved goals have {goal_dim} coordinates, so "
+                    f"it needs ({goal_dim},)"
+                )
+        for name in _EPISODE_ARRAYS:
+            if not np.isfinite(getattr(self, name)).all():
+                raise ValueError(f"episode.{name} holds NaN or infinity; allowed: finite values")
 
 
 @dataclass(frozen=True)
@@ -63,6 +76,28 @@ class NormalizerStats:
 
     mean: np.ndarray  # (dim,) float32
     std: np.ndarray  # (dim,) float32, already floored at the normalizer's eps
+
+    def __post_init__(self) -> None:
+        """Refuse statistics no normalizer has: other than two finite 1-D float32 arrays of one shape, std > 0.
+
+        Whether `dim` is the task's is for the edge to check (`dcrl.protocol.decode_policy`): statistics built in
+        this process come from the learner's own normalizers.
+        """
+        for name in ("mean", "std"):
+            array = getattr(self, name)
+            if not isinstance(array, np.ndarray) or array.dtype != np.float32 or array.ndim != 1:
+                found = f"{array.dtype} {array.shape}" if isinstance(array, np.ndarray) else type(array).__name__
+                raise ValueError(f"normalizer {name} must be a 1-D float32 numpy array, got {found}")
+            if not np.isfinite(array).all():
+                raise ValueError(f"normalizer {name} holds NaN or infinity; allowed: finite values")
+        if self.mean.shape != self.std.shape:
+            raise ValueError(
+                f"normalizer mean has shape {self.mean.shape} but std {self.std.shape}; allowed: one shape"
+            )
+        if not (self.std > 0).all():
+            raise ValueError(
+                f"normalizer std has values <= 0 (min {float(self.std.min())}); allowed: > 0 (floored at eps)"
+            )
 
 
 @dataclass(frozen=True)

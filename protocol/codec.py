@@ -79,6 +79,7 @@ _EPISODE_FIELDS = (
     "actor_id",
     "sequence",
 )
+_EPISODE_ARRAY_RANKS = {"observation": 2, "achieved_goal": 2, "action": 2, "goal": 1, "desired_goal": 1}
 _POLICY_FIELDS = ("version", "incarnation", "actor_weights", "critic_weights", "observation_stats", "goal_stats")
 _CURRICULUM_FIELDS = ("version", "epsilon", "test_success", "payload")
 _PAYLOAD_FIELDS: dict[str, tuple[str, ...]] = {
@@ -264,32 +265,45 @@ def decode_episode(payload: bytes, task: TaskSpec, limits: Limits = DEFAULT_LIMI
     """An Episode of `task`: 1 to max_episode_steps steps, float32 arrays of the task's dims, actions in [-1, 1],
     goals inside the task's goal box."""
     fields = _open(payload, MessageKind.EPISODE, _EPISODE_FIELDS, limits)
-    action = _array(fields, "action", (None, task.action_dim), limits)
-    steps = action.shape[0]
-    if not 1 <= steps <= task.max_episode_steps:
+    # Arrays first with their rank only: the Episode type checks how their shapes agree, `_check_episode_fits`
+    # whether they are the task's, each once.
+    arrays = {name: _array(fields, name, (None,) * rank, limits) for name, rank in _EPISODE_ARRAY_RANKS.items()}
+    success = _boolean(fields, "episode", "success")
+    exploration = _boolean(fields, "episode", "exploration")
+    policy_version = _integer(fields, "episode", "policy_version", minimum=0)
+    policy_incarnation = _integer(fields, "episode", "policy_incarnation", minimum=0)
+    actor_id = _integer(fields, "episode", "actor_id", minimum=0)
+    sequence = _integer(fields, "episode", "sequence", minimum=0)
+    try:
+        episode = Episode(
+            **arrays,
+            success=success,
+            exploration=exploration,
+            policy_version=policy_version,
+            policy_incarnation=policy_incarnation,
+            actor_id=actor_id,
+            sequence=sequence,
+        )
+    except ValueError as error:
+        # The arrays are finite float32 of the right ranks already: what the type can still refuse is their shapes.
+        raise InvalidArrayError(str(error)) from None
+    _check_episode_fits(episode, task)
+    _check_range("episode.action", episode.action, -1.0, 1.0)
+    for name in ("achieved_goal", "goal", "desired_goal"):
+        _check_goal_box(f"episode.{name}", getattr(episode, name), task)
+    return episode
+
+
+def _check_episode_fits(episode: Episode, task: TaskSpec) -> None:
+    """The one check of an episode against a task's dimensions and time limit (the rest holds for any Episode)."""
+    steps = episode.length
+    _check_shape("episode.action", episode.action.shape, (None, task.action_dim))
+    if steps > task.max_episode_steps:  # an Episode has at least one step
         raise InvalidArrayError(
             f"episode.action has {steps} rows (steps); {task.env_id} allows 1 to {task.max_episode_steps}"
         )
-    _check_range("episode.action", action, -1.0, 1.0)
-    observation = _array(fields, "observation", (steps + 1, task.observation_dim), limits)
-    achieved_goal = _array(fields, "achieved_goal", (steps + 1, task.goal_dim), limits)
-    goal = _array(fields, "goal", (task.goal_dim,), limits)
-    desired_goal = _array(fields, "desired_goal", (task.goal_dim,), limits)
-    for name, goals in (("achieved_goal", achieved_goal), ("goal", goal), ("desired_goal", desired_goal)):
-        _check_goal_box(f"episode.{name}", goals, task)
-    return Episode(
-        observation=observation,
-        achieved_goal=achieved_goal,
-        action=action,
-        goal=goal,
-        desired_goal=desired_goal,
-        success=_boolean(fields, "episode", "success"),
-        exploration=_boolean(fields, "episode", "exploration"),
-        policy_version=_integer(fields, "episode", "policy_version", minimum=0),
-        policy_incarnation=_integer(fields, "episode", "policy_incarnation", minimum=0),
-        actor_id=_integer(fields, "episode", "actor_id", minimum=0),
-        sequence=_integer(fields, "episode", "sequence", minimum=0),
-    )
+    _check_shape("episode.observation", episode.observation.shape, (steps + 1, task.observation_dim))
+    _check_shape("episode.achieved_goal", episode.achieved_goal.shape, (steps + 1, task.goal_dim))
 
 
 def decode_policy(
@@ -305,6 +319,12 @@ def decode_policy(
     fields = _open(payload, MessageKind.POLICY, _POLICY_FIELDS, limits)
     version = _integer(fields, "policy", "version", minimum=0)
     incarnation = _integer(fields, "policy", "incarnation", minimum=0)
+    # The statistics before the weights: their sizes are the task's observation and goal dimensions, so a snapshot
+    # of another task is refused as such rather than as weights of another architecture.
+    observation_stats = _decode_stats(
+        fields["observation_stats"], "policy.observation_stats", task.observation_dim, task, limits
+    )
+    goal_stats = _decode_stats(fields["goal_stats"], "policy.goal_stats", task.goal_dim, task, limits)
     return PolicySnapshot(
         version=version,
         incarnation=incarnation,
@@ -312,10 +332,8 @@ def decode_policy(
         critic_weights=_decode_weights(
             fields["critic_weights"], "policy.critic_weights", critic_template or {}, limits
         ),
-        observation_stats=_decode_stats(
-            fields["observation_stats"], "policy.observation_stats", task.observation_dim, limits
-        ),
-        goal_stats=_decode_stats(fields["goal_stats"], "policy.goal_stats", task.goal_dim, limits),
+        observation_stats=observation_stats,
+        goal_stats=goal_stats,
     )
 
 
@@ -644,11 +662,8 @@ def _decode_array(value: Any, where: str, shape: Shape | None, limits: Limits) -
         raise InvalidArrayError(
             f"{where}.data holds {len(data)} bytes; shape {tuple(dims)} of float32 needs {elements * _FLOAT32_BYTES}"
         )
-    if shape is not None and (
-        len(dims) != len(shape) or any(w not in (None, d) for w, d in zip(shape, dims, strict=True))
-    ):
-        wanted = tuple("any" if size is None else size for size in shape)
-        raise InvalidArrayError(f"{where} has shape {tuple(dims)}; allowed: {wanted}")
+    if shape is not None:
+        _check_shape(where, tuple(dims), shape)
     # astype copies: the result owns writable memory in native byte order instead of viewing the payload.
     array = np.frombuffer(data, dtype=WIRE_DTYPE).astype(np.float32).reshape(dims)
     if not np.isfinite(array).all():
@@ -656,16 +671,30 @@ def _decode_array(value: Any, where: str, shape: Shape | None, limits: Limits) -
     return array
 
 
-def _decode_stats(value: Any, where: str, dim: int, limits: Limits) -> NormalizerStats:
+def _decode_stats(value: Any, where: str, dim: int, task: TaskSpec, limits: Limits) -> NormalizerStats:
+    """Statistics of `dim` values, the size of `task`'s observations or goals; NormalizerStats refuses a std <= 0."""
     if not isinstance(value, dict):
         raise MalformedMessageError(f"{where} must be a map {{mean, std}}, got {type(value).__name__}")
     if set(value) != _STATS_FIELDS:
         raise MalformedMessageError(f"{where} has the fields {sorted(map(str, value))}; allowed: exactly mean, std")
-    mean = _decode_array(value["mean"], f"{where}.mean", (dim,), limits)
-    std = _decode_array(value["std"], f"{where}.std", (dim,), limits)
-    if not (std > 0).all():
-        raise OutOfRangeError(f"{where}.std has values <= 0 (min {float(std.min())}); allowed: > 0 (floored at eps)")
-    return NormalizerStats(mean=mean, std=std)
+    arrays = {field: _decode_array(value[field], f"{where}.{field}", (None,), limits) for field in ("mean", "std")}
+    for field, array in arrays.items():
+        if array.shape != (dim,):
+            raise InvalidArrayError(
+                f"{where}.{field} has shape {array.shape}; {task.env_id} needs ({dim},): the snapshot comes from "
+                "another task"
+            )
+    try:
+        return NormalizerStats(**arrays)
+    except ValueError as error:
+        # Finite float32 arrays of one shape already: what the type can still refuse is a std <= 0.
+        raise OutOfRangeError(f"{where}: {error}") from None
+
+
+def _check_shape(where: str, dims: tuple[int, ...], shape: Shape) -> None:
+    if len(dims) != len(shape) or any(wanted not in (None, size) for wanted, size in zip(shape, dims, strict=True)):
+        allowed = tuple("any" if size is None else size for size in shape)
+        raise InvalidArrayError(f"{where} has shape {dims}; allowed: {allowed}")
 
 
 def _check_range(where: str, array: np.ndarray, low: float, high: float) -> None:

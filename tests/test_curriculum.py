@@ -481,12 +481,6 @@ def test_same_seed_gives_the_same_state():
     assert not np.array_equal(first.payload.augmentation_goals, other.payload.augmentation_goals)
 
 
-def test_a_malformed_episode_is_refused():
-    episode = push_episode(np.random.default_rng(10))
-    with pytest.raises(ValueError, match="achieved_goal"):
-        curriculum(episodes=0).observe_episode(dataclasses.replace(episode, achieved_goal=episode.achieved_goal[:, :2]))
-
-
 def test_no_curriculum_publishes_nothing():
     strategy = NoCurriculum(PUSH)
     rng = np.random.default_rng(11)

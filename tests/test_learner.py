@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from dcrl.agent import Policy, RunningNormalizer
+from dcrl.agent.policy import weight_templates
 from dcrl.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.data import Episode
 from dcrl.envs import make_reward_function, task_spec
+from dcrl.protocol import InvalidArrayError, decode_policy, encode_policy
 from dcrl.services.learner import (
     DDPG,
     Learner,
@@ -287,10 +289,15 @@ def test_snapshot_policy_acts_exactly_as_the_learner(reward_fn):
         policy.act(np.zeros((2, 25), np.float32), np.zeros(3, np.float32))
 
 
-def test_policy_refuses_a_snapshot_of_another_task():
+def test_a_snapshot_of_another_task_is_refused_where_it_comes_in():
+    """Over the wire, by the sizes of its statistics (before its weights are looked at); in one process, where the
+    learner's own DDPG takes every snapshot, by torch's strict load of weights that do not fit."""
     reach = task_spec("FetchReach-v4")  # 10-dim observations
     snapshot = DDPG(reach, SMALL_NETS, seed=0).snapshot(1)
-    with pytest.raises(ValueError, match="another task"):
+    template, _ = weight_templates(PUSH, SMALL_NETS, with_critic=False)
+    with pytest.raises(InvalidArrayError, match=r"mean has shape \(10,\); FetchPush-v4 needs \(25,\).*another task"):
+        decode_policy(encode_policy(snapshot), PUSH, template)
+    with pytest.raises(ValueError, match="learner's task"):
         Policy.from_snapshot(snapshot, PUSH, SMALL_NETS)
     with pytest.raises(ValueError, match="hidden_size"):
         Policy.from_snapshot(DDPG(PUSH, SMALL_NETS, seed=0).snapshot(1), PUSH, DDPGConfig(hidden_size=32))

@@ -621,8 +621,12 @@ def test_wrong_dtype() -> None:
         bad = changed(payload, observation=array_field(episode.observation, dtype))
         with pytest.raises(InvalidArrayError, match="dtype"):
             decode_episode(bad, TASK)
+    # No Episode holds float64 (its type refuses it); the encoder refuses it in what is not checked when built.
+    with pytest.raises(ValueError, match="episode.observation must be a float32 numpy array"):
+        Episode(**{**vars(episode), "observation": episode.observation.astype(np.float64)})
+    float64_goals = data.DensityGoals(np.zeros((1, 3)), np.zeros((0, 3), np.float32))
     with pytest.raises(InvalidArrayError, match="float32 numpy array"):
-        encode_episode(Episode(**{**vars(episode), "observation": episode.observation.astype(np.float64)}))
+        encode_curriculum(CurriculumState(1, 0.0, 0.0, float64_goals))
 
 
 def test_wrong_shapes() -> None:
@@ -649,7 +653,7 @@ def test_wrong_shapes() -> None:
     with pytest.raises(InvalidArrayError, match="episode.action has shape \\(2, 2\\); allowed: \\(.any., 4\\)"):
         decode_episode(VALID["episode"][0], FETCH)  # a Tiny-v0 episode is not a FetchPush episode
     empty = {"dtype": "<f4", "shape": [0, 2], "data": b""}
-    with pytest.raises(InvalidArrayError, match="allows 1 to 8"):
+    with pytest.raises(InvalidArrayError, match="episode.action has 0 rows"):  # no Episode has 0 steps
         decode_episode(changed(payload, action=empty), TASK)
 
 
@@ -720,7 +724,7 @@ def test_out_of_range_values() -> None:
     zero_std[0] = 0.0
     message = msgpack.unpackb(VALID["policy"][0])
     message["goal_stats"]["std"] = array_field(zero_std)
-    with pytest.raises(OutOfRangeError, match="goal_stats.std"):
+    with pytest.raises(OutOfRangeError, match="goal_stats: normalizer std has values <= 0"):
         decode_policy(msgpack.packb(message), TASK, TEMPLATE)
 
 

@@ -84,12 +84,11 @@ def test_capacity_below_one_episode_is_refused():
 
 
 def test_episode_of_other_length_is_refused_and_changes_nothing():
+    # Dtypes and shapes are the Episode type's and the codec's to check (test_data.py, test_protocol.py); the
+    # ring's own constraint is that it stores whole T-step episodes.
     buffer = EpisodeReplayBuffer(PUSH, 500)
     with pytest.raises(ValueError, match="49 steps.*whole 50-step"):
         buffer.add(encoded_episode(PUSH, 0, steps=49))
-    wrong_dtype = dataclasses.replace(encoded_episode(PUSH, 0), goal=np.zeros(3, dtype=np.float64))
-    with pytest.raises(ValueError, match="float32"):
-        buffer.add(wrong_dtype)
     assert len(buffer) == 0 and buffer.transitions_inserted == 0
 
 

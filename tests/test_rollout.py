@@ -7,6 +7,7 @@ from dcrl.agent.goals import ExplorationGoals
 from dcrl.agent.rollout import ExplorationNoise, evaluate, run_episode
 from dcrl.data import CurriculumState, DensityGoals
 from dcrl.envs import make_env, task_spec
+from dcrl.protocol import decode_episode, encode_episode
 
 
 class ConstantPolicy:
@@ -40,7 +41,7 @@ def env():
 def test_episode_records_what_the_learner_and_curriculum_need(env):
     spec = task_spec("FetchPush-v4")
     episode = run_episode(env, ConstantPolicy([0, 0, 0, 0]), np.random.default_rng(0), None, reset_seed=3)
-    episode.check(spec)
+    decode_episode(encode_episode(episode), spec)  # what an actor sends passes the learner's edge
     assert episode.length == 50
     assert episode.policy_version == 7
     assert not episode.exploration

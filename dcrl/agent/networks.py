@@ -101,5 +101,5 @@ def load_weights(network: nn.Module, weights: dict[str, np.ndarray]) -> None:
     except RuntimeError as error:
         raise ValueError(
             f"{type(network).__name__.lower()} weights do not fit this network ({' '.join(str(error).split())}); "
-            "build it with the learner's hidden_size and hidden_layers"
+            "build it for the learner's task with its hidden_size and hidden_layers"
         ) from None

@@ -15,7 +15,7 @@ from torch.nn.functional import linear
 from dcrl.agent.networks import MAX_ACTION, Actor, Critic, load_weights, weight_shapes
 from dcrl.agent.normalizer import normalize_with_stats
 from dcrl.config import DDPGConfig
-from dcrl.data import NormalizerStats, PolicySnapshot
+from dcrl.data import PolicySnapshot
 from dcrl.envs import TaskSpec
 
 
@@ -62,10 +62,10 @@ class Policy:
         self._clip_raw = config.clip_observation
         self._clip = config.normalizer_clip
         self._max_action = actor.max_action
-        # float32 copies: statistics decoded from a message may come in another dtype, and float64 here would
-        # make the normalization differ from the learner's in the last bits.
-        self._observation_stats = _float32_stats(snapshot.observation_stats)
-        self._goal_stats = _float32_stats(snapshot.goal_stats)
+        # NormalizerStats are float32 by construction: float64 here would make the normalization differ from the
+        # learner's in the last bits.
+        self._observation_stats = snapshot.observation_stats
+        self._goal_stats = snapshot.goal_stats
         # act() runs every env step: calling the layers' kernels directly skips nn.Module dispatch (~30 us of
         # ~80 us per call), and the normalized [observation, goal] is written into one preallocated input row, so
         # no concatenation is needed. Same kernels, same order: the result equals Actor.forward exactly.
@@ -75,15 +75,8 @@ class Policy:
 
     @classmethod
     def from_snapshot(cls, snapshot: PolicySnapshot, task: TaskSpec, config: DDPGConfig) -> Policy:
-        for name, stats, dim in (
-            ("observation", snapshot.observation_stats, task.observation_dim),
-            ("goal", snapshot.goal_stats, task.goal_dim),
-        ):
-            if stats.mean.shape != (dim,) or stats.std.shape != (dim,):
-                raise ValueError(
-                    f"snapshot {name} statistics have shapes {stats.mean.shape} and {stats.std.shape}; "
-                    f"{task.env_id} needs ({dim},): the snapshot comes from another task"
-                )
+        """The policy of a snapshot of `task`: one the learner of this process took, or one `decode_policy` let in,
+        which refuses statistics and weights of another task or architecture (here torch's strict load would)."""
         actor = actor_network(task, config)
         load_weights(actor, snapshot.actor_weights)
         critic = None
@@ -136,7 +129,3 @@ class Policy:
             observation_tensor, goal_tensor = torch.from_numpy(observation), torch.from_numpy(goal)
             action = self._actor(observation_tensor, goal_tensor)
             return self._critic(observation_tensor, goal_tensor, action).numpy()
-
-
-def _float32_stats(stats: NormalizerStats) -> NormalizerStats:
-    return NormalizerStats(np.asarray(stats.mean, dtype=np.float32), np.asarray(stats.std, dtype=np.float32))

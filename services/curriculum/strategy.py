@@ -109,7 +109,6 @@ class DensityCurriculum:
         self.exploration_goals = _no_goals(task.goal_dim)
 
     def observe_episode(self, episode: Episode) -> None:
-        episode.check(self.task)
         self.achieved_goal_buffer.add(self._subsample_achieved_goals(episode.achieved_goal))
         # The task's own goal, not the pursued one: M_dg must describe the tasks the agent is tested on, and an
         # exploration goal would feed the curriculum's own output back into its constraint.

@@ -65,13 +65,16 @@ class EpisodeReplayBuffer:
         return self.observation.nbytes + self.achieved_goal.nbytes + self.action.nbytes + self.goal.nbytes
 
     def add(self, episode: Episode) -> None:
-        """Store one whole episode, overwriting the oldest one when the ring is full."""
+        """Store one whole episode, overwriting the oldest one when the ring is full.
+
+        The episode is one of this task (checked where it came in: `decode_episode`, or the env of the serial
+        trainer); what is the ring's own is that it stores only whole T-step episodes.
+        """
         if episode.length != self.steps_per_episode:
             raise ValueError(
                 f"episode has {episode.length} steps; the replay buffer of {self.task.env_id} stores only whole "
                 f"{self.steps_per_episode}-step episodes (collect until the time limit, do not stop at success)"
             )
-        episode.check(self.task)
         slot = self._episodes_inserted % self.capacity_episodes
         self.observation[slot] = episode.observation
         self.achieved_goal[slot] = episode.achieved_goal
