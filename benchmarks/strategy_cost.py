@@ -42,9 +42,10 @@ from dcrl.agent.rollout import ExplorationNoise, run_episode
 from dcrl.config import RunConfig, Strategy
 from dcrl.envs import make_env, make_reward_function
 from dcrl.services.curriculum import make_goal_strategy
-from dcrl.services.curriculum.trajectory_density import fit_trajectory_mixture, trajectory_features
+from dcrl.services.curriculum.trajectory_density import fit_trajectory_mixture
 from dcrl.services.learner import Learner
 from dcrl.services.learner.priorities import mixture_log_density
+from dcrl.trajectories import trajectory_features
 
 # Table I of the paper: each method's training time relative to HER's.
 PAPER_RATIO = {"her": 1.0, "dcrl": 1.08, "cher": 4.1, "mep": 1.6, "hgg": 1.4, "omega": 2.6}

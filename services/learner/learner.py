@@ -18,7 +18,7 @@ from dcrl.checkpoint import arrays_to_tensors, load_checkpoint, save_atomically,
 from dcrl.config import RunConfig, Strategy
 from dcrl.data import CurriculumState, DensityGoals, Episode, PolicySnapshot, TrajectoryDensity
 from dcrl.envs import RewardFunction
-from dcrl.services.curriculum.trajectory_density import trajectory_features
+from dcrl.trajectories import trajectory_features
 
 from .cher import CherParameters
 from .ddpg import DDPG, UpdateMetrics, mean_metrics
