@@ -33,6 +33,25 @@ app = typer.Typer(
     help="dcrl: density-based curriculum for multi-goal RL with sparse rewards (DDPG + HER, Fetch tasks).",
 )
 
+
+def show_version(value: bool) -> None:
+    if value:
+        from dcrl import __version__
+
+        typer.echo(f"dcrl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def options(
+    version: Annotated[
+        bool, typer.Option("--version", callback=show_version, is_eager=True, help="Print dcrl's version and exit.")
+    ] = False,
+) -> None:
+    # The app's own options (typer takes a command group's options from its callback); its help is the app's.
+    pass
+
+
 ConfigFile = Annotated[
     Path | None, typer.Option("--config", help="TOML or JSON file of settings (layout of a run's config.json).")
 ]
@@ -557,6 +576,67 @@ def router(
         typer.echo(f"router listening on {', '.join(map(str, endpoints))}")
         while not stop.is_set():
             stop.wait(0.5)
+
+
+@app.command("play")
+def play_command(
+    run_dir: Annotated[Path, typer.Argument(help="Run folder (config.json and checkpoints/).")],
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", min=1, help="Episodes to play. Default: the run's eval_episodes.")
+    ] = None,
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option(
+            "--checkpoint",
+            help="Checkpoint file: a run's resume.pt, learner-resume.pt or step_<env_steps>.pt. "
+            "Default: the run folder's newest, by env steps.",
+        ),
+    ] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option(
+            "--seed",
+            min=0,
+            help="Seed of the episodes' env, seeded as the run's evaluation env. Default: the run's seed, which "
+            "replays the task goals of the run's first evaluation (a run evaluated once, played from its final "
+            "checkpoint with its eval_episodes, shows the test success its metrics.csv recorded; later "
+            "evaluations continued that env's stream and are not replayed).",
+        ),
+    ] = None,
+    goal: Annotated[
+        tuple[float, float, float] | None,
+        typer.Option("--goal", help="Pursue this goal X Y Z (metres) in every episode instead of the task's."),
+    ] = None,
+) -> None:
+    """Play a run's deterministic policy on its task: each episode's success, then the success rate."""
+    import numpy as np
+
+    from dcrl.data import Episode
+    from dcrl.play import PlayError, load_policy, newest_checkpoint, play
+
+    try:
+        config, policy = load_policy(run_dir, checkpoint)
+        played = checkpoint if checkpoint is not None else newest_checkpoint(run_dir)
+    except PlayError as error:
+        raise fail(str(error)) from None
+    count = episodes if episodes is not None else config.schedule.eval_episodes
+    seed = config.seed if seed is None else seed
+    typer.echo(f"playing {played} on {config.env_id}, seed {seed}")
+    width = len(str(count))
+
+    def report(index: int, episode: Episode) -> None:
+        distance = float(np.linalg.norm(episode.achieved_goal[-1] - episode.goal))
+        goal_text = " ".join(f"{x:.3f}" for x in episode.goal)
+        typer.echo(
+            f"episode {index + 1:>{width}}/{count}: {'success' if episode.success else 'failure'}  "
+            f"goal {goal_text}  final distance {distance:.3f}"
+        )
+
+    try:
+        successes = play(config, policy, count, seed, goal, on_episode=report)
+    except ValueError as error:
+        raise fail(str(error)) from None
+    typer.echo(f"success rate {sum(successes) / count:.2f} ({sum(successes)}/{count}) on {config.env_id}")
 
 
 @app.command()
