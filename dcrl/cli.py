@@ -643,34 +643,63 @@ def play_command(
 def plot(
     run_dirs: Annotated[list[Path], typer.Argument(help="Run folders (each with config.json and metrics.csv).")],
     out: Annotated[Path, typer.Option("--out", help="Figure file: .png or .pdf.")] = Path("curves.png"),
-    title: Annotated[str, typer.Option(help="Figure title; default the task id.")] = "",
+    title: Annotated[str, typer.Option(help="Figure title; default the task id (one panel per task).")] = "",
     epochs: Annotated[
         bool, typer.Option("--epochs", help="x axis in epochs of the runs' preset (the paper's: 80,000 env steps).")
     ] = False,
+    merge_settings: Annotated[
+        bool,
+        typer.Option(
+            "--merge-settings",
+            help="Average runs of one task and strategy across their settings too (default: a curve per settings).",
+        ),
+    ] = False,
+    skip_empty: Annotated[
+        bool,
+        typer.Option("--skip-empty", help="Leave out runs without test results (default: refuse them) and list them."),
+    ] = False,
 ) -> None:
-    """Plot learning curves of run folders: mean test success and standard error across seeds, per method."""
-    from dcrl.plots import load_curves, plot_curves, preset_epoch_env_steps
+    """Plot learning curves of run folders: mean test success +- standard error across seeds.
 
-    missing = [str(d) for d in run_dirs if not (d / "config.json").is_file() or not (d / "metrics.csv").is_file()]
-    if missing:
-        raise fail(f"not run folders (no config.json and metrics.csv): {', '.join(missing)}")
+    One curve per task, strategy and settings (runs that differ only by seed), one panel per task; prints what each
+    curve grouped. Runs of different settings are never averaged unless --merge-settings.
+    """
+    from dcrl.plots import EmptyRunError, curves_from_runs, describe, plot_curves, preset_epoch_env_steps, read_run
+
+    not_runs = [str(d) for d in run_dirs if not (d / "config.json").is_file()]
+    if not_runs:
+        raise fail(f"not run folders (no config.json): {', '.join(not_runs)}")
     try:
         import matplotlib  # noqa: F401
     except ImportError:
         raise fail("plotting needs matplotlib: pip install -e '.[plot]'") from None
-    curves = load_curves(run_dirs)
-    if not title:
-        title = json.loads((run_dirs[0] / "config.json").read_text())["env_id"]
+    runs, empty = [], []
+    for run_dir in run_dirs:
+        try:
+            runs.append(read_run(run_dir))
+        except EmptyRunError:
+            empty.append(str(run_dir))
+        except ValueError as error:
+            raise fail(str(error)) from None
+    if empty and not runs:
+        raise fail(f"no run has test results (empty or missing metrics.csv): {', '.join(empty)}")
+    if empty and not skip_empty:
+        raise fail(
+            f"runs without test results (empty or missing metrics.csv): {', '.join(empty)}; "
+            "--skip-empty plots the others"
+        )
     try:
-        epoch_env_steps = preset_epoch_env_steps(run_dirs) if epochs else None
+        curves = curves_from_runs(runs, merge_settings)
+        epoch_env_steps = preset_epoch_env_steps([run.folder for run in runs]) if epochs else None
     except ValueError as error:
         raise fail(str(error)) from None
-    plot_curves(curves, title, out, epoch_env_steps)
+    if empty:
+        typer.echo(f"skipped (no test results): {', '.join(empty)}")
+    if merge_settings:
+        typer.echo("--merge-settings: runs of one task and strategy are averaged across their settings")
     for curve in curves:
-        typer.echo(
-            f"{curve.label:<28} {curve.seeds} seeds, final {curve.mean[-1]:.2f} +- {curve.standard_error[-1]:.2f} "
-            f"at {int(curve.env_steps[-1]):,d} env steps"
-        )
+        typer.echo(describe(curve))
+    plot_curves(curves, title, out, epoch_env_steps)
     typer.echo(f"wrote {out}")
 
 
