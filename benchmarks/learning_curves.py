@@ -110,7 +110,7 @@ def summarize(runs: dict, out: Path) -> None:
         return
     folders = [folder for _, folder in runs.values() if (folder / "metrics.csv").is_file()]
     config = next(iter(runs.values()))[0]
-    plot_curves(load_curves(folders), config.env_id, out / "curves.png")
+    plot_curves(load_curves(folders, skip_empty=True), config.env_id, out / "curves.png")
     print(f"wrote {out / 'curves.png'}")
 
 
