@@ -508,6 +508,20 @@ def test_hostile_array_shapes_and_dtypes_raise_protocol_errors(kind: str) -> Non
         assume(not isinstance(shape, int) or -(2**63) <= shape < 2**64)
         assume(not isinstance(dtype, int) or -(2**63) <= dtype < 2**64)
         parent[path[-1]] = {"dtype": dtype, "shape": shape, "data": data}
+        # Another number of rows, well formed, is a valid array where rows may vary (a curriculum's K = 0 goals): it
+        # may decode, or be refused for its values or for disagreeing with another array, but by a ProtocolError.
+        other_rows = (
+            dtype == "<f4"
+            and isinstance(shape, list)
+            and len(shape) == len(original["shape"])
+            and shape[1:] == original["shape"][1:]
+            and all(isinstance(size, int) and not isinstance(size, bool) and size >= 0 for size in shape)
+            and len(data) == 4 * math.prod(shape)
+        )
+        if other_rows:
+            with contextlib.suppress(ProtocolError):
+                decode(msgpack.packb(forged, use_bin_type=True))
+            return
         with pytest.raises(ProtocolError):
             decode(msgpack.packb(forged, use_bin_type=True))
 
