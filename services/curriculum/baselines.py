@@ -41,7 +41,8 @@ KL_SAMPLES = 1000
 """Desired goals OMEGA's KL(p_dg || p_ag) is estimated on (mrl's number)."""
 
 
-def _check_strategy(state: dict[str, Any], expected: Strategy) -> None:
+def check_strategy(state: dict[str, Any], expected: Strategy) -> None:
+    """Refuse a curriculum checkpoint of another strategy (every GoalStrategy's load_state_dict asks this first)."""
     if state.get("strategy") != expected.value:
         raise ValueError(
             f"curriculum checkpoint is of strategy {state.get('strategy')!r}, this run's is {expected.value!r}: "
@@ -130,7 +131,7 @@ class RarestGoalCurriculum:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        _check_strategy(state, self.strategy)
+        check_strategy(state, self.strategy)
         self.achieved_goals.load_state_dict(state["achieved_goals"])
         self.desired_goals.load_state_dict(state["desired_goals"])
         self.cutoff.load_state_dict(state["cutoff"])
@@ -244,7 +245,7 @@ class MatchingCurriculum:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        _check_strategy(state, Strategy.HGG)
+        check_strategy(state, Strategy.HGG)
         self.pool.load_state_dict(state["pool"])
         self.env.unwrapped.np_random.bit_generator.state = state["env_rng"]  # type: ignore[attr-defined]
         self.test_success_window.load_state_dict(state["test_success_window"])
@@ -328,7 +329,7 @@ class TrajectoryRarityCurriculum:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        _check_strategy(state, Strategy.MEP)
+        check_strategy(state, Strategy.MEP)
         self.buffer.load_state_dict(tensors_to_arrays(state["buffer"]))
         self.test_success_window.load_state_dict(state["test_success_window"])
         self.version = int(state["version"])

@@ -17,7 +17,7 @@ from dcrl.config import CurriculumConfig, RunConfig, Strategy
 from dcrl.data import CurriculumState, DensityGoals, Episode
 from dcrl.envs import TaskSpec
 
-from .baselines import MatchingCurriculum, RarestGoalCurriculum, TrajectoryRarityCurriculum
+from .baselines import MatchingCurriculum, RarestGoalCurriculum, TrajectoryRarityCurriculum, check_strategy
 from .buffers import GoalBuffer
 from .density import GoalDensityModel
 from .selection import (
@@ -159,7 +159,7 @@ class DensityCurriculum:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        _check_strategy(state, Strategy.DCRL)
+        check_strategy(state, Strategy.DCRL)
         self.achieved_goal_buffer.load_state_dict(state["achieved_goal_buffer"])
         self.desired_goal_buffer.load_state_dict(state["desired_goal_buffer"])
         self.rng.bit_generator.state = state["rng"]
@@ -248,16 +248,8 @@ class NoCurriculum:
         return {"strategy": self.strategy.value, "test_success": self.test_success}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        _check_strategy(state, self.strategy)
+        check_strategy(state, self.strategy)
         self.test_success = _check_success_rate(float(state["test_success"]))
-
-
-def _check_strategy(state: dict[str, Any], expected: Strategy) -> None:
-    if state.get("strategy") != expected.value:
-        raise ValueError(
-            f"curriculum checkpoint is of strategy {state.get('strategy')!r}, this run's is {expected.value!r}: "
-            "resume a run with the strategy it was started with"
-        )
 
 
 def make_goal_strategy(config: RunConfig) -> GoalStrategy:
