@@ -96,8 +96,16 @@ def test_curriculum_reaches_the_actors_and_the_learner(peer):
     monitor.wait_for(
         "the curriculum at both actors", lambda: (monitor.counter("actor", "curriculum_version") or -1) >= version, 30
     )
-    epsilon = monitor.counter("curriculum", "epsilon")
-    assert monitor.counter("actor", "epsilon") == pytest.approx(epsilon, abs=0.2)  # may lag one test result
+    # The actors' epsilon trails the curriculum's by the messages in flight: wait until they agree (within 0.2, one
+    # test result's move), rather than compare one snapshot of each while test results keep arriving.
+    monitor.wait_for(
+        "the curriculum's epsilon at the actors",
+        lambda: (
+            abs((monitor.counter("actor", "epsilon") or -1.0) - (monitor.counter("curriculum", "epsilon") or 0.0))
+            <= 0.2
+        ),
+        30,
+    )
     monitor.wait_for("epsilon at the learner", lambda: monitor.counter("learner", "epsilon") is not None, 10)
 
 
