@@ -3,8 +3,7 @@
 Each (strategy, seed) is one `SerialTrainer` run in its own process; `--jobs` of them run at once. A run ends at
 `--steps` env steps or after `--minutes` of wall time, whichever comes first, so the curves go "as far as the
 machine allows". Each run writes its run folder (metrics.csv, TensorBoard events) under `--out`; the script then
-prints one table of test success by env steps and writes `summary.csv` (and `curves.png` when matplotlib is
-installed: `pip install -e '.[plot]'`).
+prints one table of test success by env steps and writes `summary.csv` and `curves.png`.
 
     python benchmarks/learning_curves.py --env FetchPush-v4 --strategies her dcrl --seeds 0 1 --minutes 55
 """
@@ -103,11 +102,6 @@ def summarize(runs: dict, out: Path) -> None:
                 values.append(f"{match[0]:.2f}" if match else "")
             writer.writerow([step, *values])
             print(f"{step:>10}  " + "  ".join(f"{value:>9}" for value in values))
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        print("matplotlib not installed: no curves.png (pip install -e '.[plot]')")
-        return
     folders = [folder for _, folder in runs.values() if (folder / "metrics.csv").is_file()]
     config = next(iter(runs.values()))[0]
     plot_curves(load_curves(folders, skip_empty=True), config.env_id, out / "curves.png")

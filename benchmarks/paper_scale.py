@@ -4,7 +4,7 @@ Each (strategy, seed) is one `dcrl train --serial` process with its own run fold
 already holds a checkpoint is resumed (`--resume`) instead of started again, so the same command, repeated, takes
 every run further: runs that stopped at the `--minutes` deadline (SIGTERM: each writes a checkpoint after its current
 round) continue where they stopped. At the end it prints, for every run, the env steps and wall time at which test
-success first reached each `--targets` value, and the curves' table; with matplotlib, `curves.png` too.
+success first reached each `--targets` value, and the curves' table.
 
     python benchmarks/paper_scale.py --env FetchPush-v4 --strategies her dcrl --seeds 0 --minutes 100 \\
         --out /work/runs/paper-push

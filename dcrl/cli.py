@@ -669,10 +669,6 @@ def plot(
     not_runs = [str(d) for d in run_dirs if not (d / "config.json").is_file()]
     if not_runs:
         raise fail(f"not run folders (no config.json): {', '.join(not_runs)}")
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise fail("plotting needs matplotlib: pip install -e '.[plot]'") from None
     runs, empty = [], []
     for run_dir in run_dirs:
         try:

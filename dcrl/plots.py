@@ -15,7 +15,7 @@ rerun of one experiment, and averaging both would count that seed twice and unde
 them silently (the longer, say) would hide that the folders disagree, so the user chooses which to pass.
 
 The pure part (reading a run into a `Run`, grouping, labels, aggregation) is separate from the figure
-(`plot_curves`), which needs matplotlib (`pip install -e '.[plot]'`).
+(`plot_curves`) with matplotlib.
 """
 
 from __future__ import annotations
@@ -403,7 +403,7 @@ def draw_curves(curves: Sequence[Curve], title: str = "", epoch_env_steps: int |
 
 
 def plot_curves(curves: Sequence[Curve], title: str, out: Path, epoch_env_steps: int | None = None) -> None:
-    """A PNG or PDF (by `out`'s suffix) of `draw_curves`; needs matplotlib (`pip install -e '.[plot]'`)."""
+    """A PNG or PDF (by `out`'s suffix) of `draw_curves`."""
     figure = draw_curves(curves, title, epoch_env_steps)
     import matplotlib.pyplot as plt  # after draw_curves chose the Agg backend
 
