@@ -106,6 +106,9 @@ def main() -> None:
             log = (args.out / f"{folder.name}.log").open("a")
             processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + args.minutes * 60
+        # SIGTERM to this driver (a `kill`, a job scheduler) stops the runs as the deadline does, with their
+        # checkpoints; without the handler Python would exit at once and leave the runs going on their own.
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
         try:
             while any(p.poll() is None for p in processes.values()) and time.monotonic() < deadline:
                 time.sleep(2.0)
