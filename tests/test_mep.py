@@ -14,6 +14,7 @@ from sklearn.mixture import BayesianGaussianMixture
 
 from dcrl.services.curriculum.trajectory_density import TrajectoryBuffer, fit_trajectory_mixture, mixture_parameters
 from dcrl.services.learner.priorities import EpisodePriorities, mixture_log_density, rank_priorities
+from dcrl.services.learner.sampling import draw_indices
 from dcrl.trajectories import GaussianMixtureParameters, trajectory_features
 
 
@@ -227,7 +228,7 @@ def test_sampling_is_uniform_before_the_first_model():
     priorities = EpisodePriorities(capacity=10)
     priorities.score(np.array([0, 1]), np.zeros((2, 4)))  # no model yet: nothing to score with
     np.testing.assert_array_equal(priorities.probabilities(7), np.full(7, 1 / 7))
-    drawn = priorities.sample(7000, 7, np.random.default_rng(0))
+    drawn = draw_indices(priorities.probabilities(7), 7000, np.random.default_rng(0))
     counts = np.bincount(drawn, minlength=7)
     assert counts.sum() == 7000 and len(counts) == 7
     assert (np.abs(counts - 1000) < 150).all()
@@ -239,7 +240,7 @@ def test_the_most_common_trajectory_is_never_sampled():
     # Slot 2 sits at the mode; the others at distances 1..5 from it.
     features = np.array([[1.0, 0.0], [0.0, 2.0], [0.0, 0.0], [3.0, 0.0], [0.0, 4.0], [5.0, 0.0]])
     priorities.score(np.arange(6), features)
-    drawn = priorities.sample(10_000, 6, np.random.default_rng(1))
+    drawn = draw_indices(priorities.probabilities(6), 10_000, np.random.default_rng(1))
     counts = np.bincount(drawn, minlength=6)
     assert counts[2] == 0
     expected = rank_priorities(mixture_log_density(unit_mixture(2), features))
@@ -271,9 +272,6 @@ def test_episode_priorities_round_trip_through_their_state_dict():
     restored = EpisodePriorities(capacity=6, temperature=0.5)
     restored.load_state_dict(priorities.state_dict())
     np.testing.assert_array_equal(restored.probabilities(4), priorities.probabilities(4))
-    np.testing.assert_array_equal(
-        restored.sample(50, 4, np.random.default_rng(2)), priorities.sample(50, 4, np.random.default_rng(2))
-    )
     # The restored mixture scores the next episode as the original would.
     for twin in (priorities, restored):
         twin.score(np.array([4]), np.array([[1.0, 1.0]]))

@@ -129,8 +129,9 @@ class EpisodePriorities:
       `score(np.arange(n_stored), features of every stored episode)` (about 0.3 s for 20,000 episodes of 153
       numbers on one core).
     - `score([slot], features)` for each episode inserted afterwards (it overwrites the slot's old value).
-    - `sample(n, n_stored, rng)` for the episodes of a batch. The ranking is recomputed at most once between
-      changes (a few ms for 20,000 episodes), not on every batch.
+    - `probabilities(n_stored)` for the episodes of a batch, which the replay's sampler draws from
+      (`sampling.draw_indices`). The ranking is recomputed at most once between changes (a few ms for 20,000
+      episodes), not on every batch.
     Before the first model every stored episode is equally likely, as in mrl's port; the authors' code instead
     ranks uninitialized memory (np.empty) until its first fit, which is arbitrary.
     """
@@ -146,12 +147,10 @@ class EpisodePriorities:
         self._params: GaussianMixtureParameters | None = None
         self._log_density = np.zeros(capacity, dtype=np.float64)
         self._scored = np.zeros(capacity, dtype=bool)
-        # The cached distribution over slots [0, _cached_n), its normalized cumulative sum, and whether a model or
-        # score changed since.
+        # The cached distribution over slots [0, _cached_n), and whether a model or score changed since.
         self._dirty = True
         self._cached_n = 0
         self._probability = np.zeros(0)
-        self._cdf = np.zeros(0)
 
     @property
     def params(self) -> GaussianMixtureParameters | None:
@@ -229,22 +228,10 @@ class EpisodePriorities:
                     "current mixture: after set_model, score every stored episode, then each new one"
                 )
             probability = rank_priorities(self._log_density[:n_stored], self.temperature)
-        cdf = np.cumsum(probability)
-        # Normalized so the last entry is exactly 1: a uniform draw in [0, 1) then always lands on a slot, and a
-        # slot of probability 0 (equal neighbours in the cdf) can never be drawn.
-        cdf /= cdf[-1]
         probability.setflags(write=False)
         self._probability = probability
-        self._cdf = cdf
         self._cached_n = n_stored
         self._dirty = False
-
-    def sample(self, n: int, n_stored: int, rng: np.random.Generator) -> np.ndarray:
-        """n slot indices in [0, n_stored), drawn with replacement with `probabilities(n_stored)`. (n,) int64."""
-        if n < 0:
-            raise ValueError(f"n must be >= 0, got {n}")
-        self.probabilities(n_stored)
-        return np.searchsorted(self._cdf, rng.random(n), side="right").astype(np.int64)
 
     def state_dict(self) -> dict[str, Any]:
         """Numpy arrays and plain values; the mixture, when there is one, as its own arrays."""

@@ -51,6 +51,15 @@ class TransitionBatch:
         )
 
 
+def draw_indices(probability: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n indices into `probability` (non-negative, any positive sum), drawn with replacement in proportion to it.
+
+    An entry of probability 0 is never drawn: its cumulative sum equals its left neighbour's, so no draw lands in it.
+    """
+    cdf = np.cumsum(probability)
+    return np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(cdf) - 1)
+
+
 def sample_transition_indices(
     buffer: EpisodeReplayBuffer, n: int, rng: np.random.Generator, episode_probability: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -64,8 +73,7 @@ def sample_transition_indices(
                 f"episode_probability has shape {episode_probability.shape}; it needs one entry per stored episode "
                 f"({buffer.episodes_stored},)"
             )
-        cdf = np.cumsum(episode_probability)
-        episode = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(cdf) - 1)
+        episode = draw_indices(episode_probability, n, rng)
         return episode, rng.integers(0, buffer.steps_per_episode, size=n)
     # One draw over the flat transition index e * T + t: every stored transition is equally likely.
     transition = rng.integers(0, len(buffer), size=n)
