@@ -3,6 +3,7 @@ vectorized lazier-than-lazy greedy against a plain per-group reference of the co
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dcrl.config import CherConfig
 from dcrl.services.learner.cher import (
     CherParameters,
     cher_lambda,
@@ -21,6 +23,15 @@ from dcrl.services.learner.cher import (
     neighbour_similarity,
     select_cher_indices,
 )
+
+OFFICIAL_BASE = 1.0001
+"""The official code's lambda base, 1 + 1e-4."""
+
+
+def official() -> CherParameters:
+    """The sizes and schedule the config's `cher` section defaults to."""
+    return CherParameters.from_config(CherConfig())
+
 
 # --- reference: one group at a time, plain loops, coverage kept as the official `fa` keeps it (bug fixed) ---------
 
@@ -99,19 +110,19 @@ def reference_select_groups(goals, achieved, lam, keys, samples) -> np.ndarray:
 
 
 def test_lambda_is_one_at_the_start_of_an_epoch_and_grows_geometrically():
-    assert cher_lambda(0) == 1.0
-    assert cher_lambda(1) == pytest.approx(1.0001, rel=1e-15)
+    assert cher_lambda(0, OFFICIAL_BASE) == 1.0
+    assert cher_lambda(1, OFFICIAL_BASE) == pytest.approx(1.0001, rel=1e-15)
     # 2000 updates per epoch (50 cycles x 40 batches): 1.0001 ** 2000 = exp(2000 ln 1.0001) = 1.22140...
-    assert cher_lambda(2000) == pytest.approx(math.exp(2000 * math.log1p(1e-4)), rel=1e-12)
-    assert cher_lambda(2000) == pytest.approx(1.2214, abs=1e-4)
+    assert cher_lambda(2000, OFFICIAL_BASE) == pytest.approx(math.exp(2000 * math.log1p(1e-4)), rel=1e-12)
+    assert cher_lambda(2000, OFFICIAL_BASE) == pytest.approx(1.2214, abs=1e-4)
     assert cher_lambda(3, base=2.0) == 8.0
-    np.testing.assert_allclose(cher_lambda(np.array([0, 1, 2])), [1.0, 1.0001, 1.0001**2], rtol=1e-15)
+    np.testing.assert_allclose(cher_lambda(np.array([0, 1, 2]), OFFICIAL_BASE), [1.0, 1.0001, 1.0001**2], rtol=1e-15)
 
 
 @pytest.mark.parametrize("step", [-1, 1.5, True])
 def test_lambda_refuses_a_step_that_is_not_a_count(step):
     with pytest.raises(ValueError, match="learning_step"):
-        cher_lambda(step)
+        cher_lambda(step, OFFICIAL_BASE)
 
 
 @pytest.mark.parametrize("base", [0.0, -1.0, math.inf, math.nan])
@@ -217,7 +228,7 @@ def test_paper_size_selection_picks_distinct_candidates_in_every_group():
     rng = np.random.default_rng(0)
     goals = rng.normal(size=(64, 128, 3)).astype(np.float32)
     achieved = (goals + 0.05 * rng.normal(size=goals.shape)).astype(np.float32)
-    picked = CherParameters().select(goals, achieved, learning_step=100, rng=rng)
+    picked = official().select(goals, achieved, learning_step=100, rng=rng)
     assert picked.shape == (64, 64)
     assert ((picked >= 0) & (picked < 128)).all()
     assert all(len(set(row)) == 64 for row in picked)
@@ -312,11 +323,11 @@ def test_greedy_refuses_mismatched_keys():
         lazier_than_lazy_greedy(np.zeros((1, 5)), np.full((1, 1, 5), np.inf), 3)
 
 
-def test_parameters_default_to_the_official_sizes_and_schedule():
-    parameters = CherParameters()
+def test_the_configs_defaults_are_the_official_sizes_and_schedule():
+    parameters = official()
     assert (parameters.candidates_per_group, parameters.picks_per_group, parameters.samples_per_pick) == (128, 64, 3)
     assert parameters.lam(0) == 1.0
-    assert parameters.lam(2000) == cher_lambda(2000)
+    assert parameters.lam(2000) == cher_lambda(2000, OFFICIAL_BASE)
     assert parameters.groups_for(4096) == 64
     with pytest.raises(ValueError, match="multiple"):
         parameters.groups_for(100)
@@ -336,4 +347,4 @@ def test_parameters_default_to_the_official_sizes_and_schedule():
 )
 def test_parameters_refuse_impossible_sizes(fields, match):
     with pytest.raises(ValueError, match=match):
-        CherParameters(**fields)
+        dataclasses.replace(official(), **fields)

@@ -54,18 +54,18 @@ from typing import overload
 import numpy as np
 from scipy.spatial.distance import cdist
 
-DEFAULT_LAMBDA_BASE = 1.0 + 1e-4
+from dcrl.config import CherConfig
 
 
 @overload
-def cher_lambda(learning_step: int, base: float = DEFAULT_LAMBDA_BASE) -> float: ...
+def cher_lambda(learning_step: int, base: float) -> float: ...
 
 
 @overload
-def cher_lambda(learning_step: np.ndarray, base: float = DEFAULT_LAMBDA_BASE) -> np.ndarray: ...
+def cher_lambda(learning_step: np.ndarray, base: float) -> np.ndarray: ...
 
 
-def cher_lambda(learning_step: int | np.ndarray, base: float = DEFAULT_LAMBDA_BASE) -> float | np.ndarray:
+def cher_lambda(learning_step: int | np.ndarray, base: float) -> float | np.ndarray:
     """lambda = base ** learning_step, the weight of proximity against diversity (the official lambda_starter is 1).
 
     learning_step is the number of batches selected since the epoch began (0 for the first), so lambda is 1 at the
@@ -254,16 +254,21 @@ def select_cher_indices(
 
 @dataclasses.dataclass(frozen=True)
 class CherParameters:
-    """CHER's sizes and schedule; the defaults are the official ones (128 candidates -> 64 picks, best of 3).
+    """CHER's sizes and schedule (the official ones, 128 candidates -> 64 picks, best of 3, are the defaults of the
+    config's `cher` section, declared there once: `CherParameters.from_config`).
 
     A batch of `groups * picks_per_group` transitions is drawn as `groups * candidates_per_group` HER candidates
     (groups on axis 0), each group selected independently.
     """
 
-    candidates_per_group: int = 128
-    picks_per_group: int = 64
-    samples_per_pick: int = 3
-    lambda_base: float = DEFAULT_LAMBDA_BASE
+    candidates_per_group: int
+    picks_per_group: int
+    samples_per_pick: int
+    lambda_base: float
+
+    @classmethod
+    def from_config(cls, config: CherConfig) -> CherParameters:
+        return cls(config.candidates_per_group, config.picks_per_group, config.samples_per_pick, config.lambda_base)
 
     def __post_init__(self) -> None:
         if self.candidates_per_group < 2:

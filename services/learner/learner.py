@@ -63,11 +63,7 @@ class Learner:
             else None
         )
         cher = self.config.cher
-        self.selection = (
-            CherParameters(cher.candidates_per_group, cher.picks_per_group, cher.samples_per_pick, cher.lambda_base)
-            if curriculum.strategy is Strategy.CHER
-            else None
-        )
+        self.selection = CherParameters.from_config(cher) if curriculum.strategy is Strategy.CHER else None
         self.learning_step = 0  # batches drawn since the epoch began: CHER's lambda schedule restarts each epoch
         self.samples_drawn = 0
         self.snapshots_taken = 0
