@@ -14,13 +14,34 @@ and every episode resets it again without a seed, so the episodes continue the e
 the episodes meet the task goals of the run's first evaluation; a run's later evaluations came after the earlier
 ones in that stream and are not replayed (the resume checkpoint holds the stream's state after the last evaluation,
 not before it).
+
+Recording (`Video`, `dcrl play --video out.mp4`): the same episodes, rendered offscreen and encoded into one H.264 mp4,
+episode after episode. Each episode contributes T+1 frames for its T steps: the scene right after its reset, then
+after each step (51 frames, 2.04 s at the env's 25 fps, for a 50-step Fetch episode); the target sphere marks the
+goal pursued. Rendering reads the simulation and never steps it, so the episodes, their goals and their successes
+are those of a play without a video. The file appears under its name only once complete (ffmpeg writes
+`<name>.partial` first), so a play cut short leaves no truncated video behind.
+
+MuJoCo's offscreen renderer needs an OpenGL backend, named by MUJOCO_GL, which mujoco reads once, when it is first
+imported: `select_gl_backend` must run before anything in the process imports mujoco or gymnasium_robotics (this
+module imports neither; `make_env` imports them on the first env). It keeps the user's MUJOCO_GL when set, else takes
+EGL (a GPU's driver, or Mesa's software device) if it works, else OSMesa (software) if it works, and raises a
+`PlayError` naming what to install when neither does. "Works" is tried, not guessed: the backend's library must load
+(ctypes, a millisecond), then a fresh interpreter must make MuJoCo's own 8x8 context with it (under a second). Not
+in this process: trying EGL here would import mujoco and PyOpenGL with EGL as their backend, and a failed EGL could
+then not give way to OSMesa.
 """
 
 from __future__ import annotations
 
+import ctypes
+import os
 import re
+import subprocess
+import sys
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -165,6 +186,8 @@ def play(
     seed: int,
     goal: Sequence[float] | np.ndarray | None = None,
     on_episode: Callable[[int, Episode], None] | None = None,
+    video: Video | None = None,
+    on_video: Callable[[RecordedVideo], None] | None = None,
 ) -> list[bool]:
     """Each of `episodes` deterministic episodes of `policy` on the run's task: whether it ended at its goal.
 
@@ -172,15 +195,28 @@ def play(
     so `seed` = the run's replays the goals of its first evaluation. `goal` (goal_dim,): pursue this goal in every
     episode instead of the one the reset drew; the env then judges success against it. `on_episode(i, episode)` is
     called after each episode, to report it as it ends.
+
+    `video`: also record the episodes into one mp4 (T+1 frames an episode: its reset, then each step) and call
+    `on_video` with what was written once the file is complete. Call `select_gl_backend` first, before mujoco is
+    imported. The episodes are the same with and without a video.
     """
     if episodes < 1:
         raise ValueError(f"episodes = {episodes}; it must be an integer >= 1")
     task = config.task
-    env = make_env(config.env_id)
+    if video is None:
+        env = make_env(config.env_id)
+    else:
+        env = make_env(config.env_id, render_mode="rgb_array", width=video.width, height=video.height)
     if goal is not None:
         env = PursueGoal(env, checked_goal(goal, task.goal_dim))
+    writer: VideoWriter | None = None
     try:
-        env.reset(seed=evaluation_env_seed(seed))  # as TrainingLoop seeds its evaluation env, once
+        # As TrainingLoop seeds its evaluation env, once; before the recorder, so the video holds no seeding reset.
+        env.reset(seed=evaluation_env_seed(seed))
+        if video is not None:
+            fps = video.fps if video.fps is not None else env_fps(env, config.env_id)
+            writer = VideoWriter(video.path, video.width, video.height, fps)
+            env = RecordFrames(env, writer.write)  # outermost: a frame shows the goal PursueGoal set
         rng = evaluation_rng(seed)  # a test episode draws nothing from it; passed as the evaluation passes it
         successes = []
         for index in range(episodes):
@@ -188,7 +224,14 @@ def play(
             successes.append(episode.success)
             if on_episode is not None:
                 on_episode(index, episode)
+        if writer is not None:
+            recorded = writer.finish()
+            writer = None
+            if on_video is not None:
+                on_video(recorded)
     finally:
+        if writer is not None:  # an episode failed or was interrupted: no partial video left behind
+            writer.abort()
         env.close()
     return successes
 
@@ -218,3 +261,223 @@ class PursueGoal(gym.Wrapper):
         observation = dict(observation)
         observation["desired_goal"] = self._goal.astype(observation["desired_goal"].dtype)
         return observation, info
+
+
+# --- Recording -----------------------------------------------------------------------------------------------------
+
+DEFAULT_VIDEO_SIZE = (480, 360)
+"""Width and height of a recorded frame, in pixels (the 4:3 view of the task pictures `dcrl.envs.render` draws)."""
+
+MAX_VIDEO_SIDE = 4096
+"""The largest frame side accepted: MuJoCo allocates its offscreen buffer at the frame's size."""
+
+
+@dataclass(frozen=True)
+class Video:
+    """Where and how to record the played episodes: an H.264 mp4 of `width` x `height` frames at `fps` (None: the
+    env's `render_fps`, real time). The pixel format yuv420p halves the colour resolution, so both sides are even."""
+
+    path: Path
+    width: int = DEFAULT_VIDEO_SIZE[0]
+    height: int = DEFAULT_VIDEO_SIZE[1]
+    fps: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.path.suffix.lower() != ".mp4":
+            raise PlayError(f"video = {self.path}; it must be a .mp4 file (H.264)")
+        if self.path.is_dir():
+            raise PlayError(f"video = {self.path} is a folder; give a .mp4 file")
+        for name, side in (("width", self.width), ("height", self.height)):
+            if not 16 <= side <= MAX_VIDEO_SIDE or side % 2:
+                raise PlayError(
+                    f"video {name} = {side}; it must be an even number of pixels from 16 to {MAX_VIDEO_SIDE} "
+                    "(H.264 in yuv420p needs even sides)"
+                )
+        if self.fps is not None and not (np.isfinite(self.fps) and self.fps > 0):
+            raise PlayError(f"video fps = {self.fps}; it must be a positive number of frames per second")
+
+
+@dataclass(frozen=True)
+class RecordedVideo:
+    """A video written: its file, its frames (T+1 for each episode of T steps), their rate and size."""
+
+    path: Path
+    frames: int
+    fps: float
+    width: int
+    height: int
+
+
+def env_fps(env: gym.Env, env_id: str) -> float:
+    """The env's real-time frame rate, its `render_fps` (25 for the Fetch tasks: one frame per 0.04 s step)."""
+    fps = env.metadata.get("render_fps")
+    if not isinstance(fps, int | float) or not fps > 0:
+        raise PlayError(f"{env_id} declares no render_fps; give the video's frame rate (--fps)")
+    return float(fps)
+
+
+class RecordFrames(gym.Wrapper):
+    """An env that renders after every reset and every step and hands each frame (H, W, 3 uint8) to `sink`.
+
+    Rendering a Fetch env moves the target sphere to the env's goal and recomputes the derived quantities of the
+    current state (mj_forward); it steps nothing, so the episode is the one an unrecorded env plays.
+    """
+
+    def __init__(self, env: gym.Env, sink: Callable[[np.ndarray], None]) -> None:
+        super().__init__(env)
+        self._sink = sink
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        result = self.env.reset(seed=seed, options=options)
+        self._record()
+        return result
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        result = self.env.step(action)
+        self._record()
+        return result
+
+    def _record(self) -> None:
+        self._sink(np.asarray(self.env.render()))
+
+
+class VideoWriter:
+    """Frames into an H.264 mp4 through the ffmpeg binary imageio-ffmpeg ships.
+
+    ffmpeg writes `<path>.partial`; `finish` renames it to `path` once every frame is encoded, `abort` deletes it.
+    """
+
+    def __init__(self, path: Path, width: int, height: int, fps: float) -> None:
+        import imageio_ffmpeg  # only a recording needs it
+
+        self.path, self.width, self.height, self.fps = path, width, height, fps
+        self.partial = path.with_name(path.name + ".partial")
+        self.frames = 0
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise PlayError(f"cannot write the video {path}: {first_line(error)}") from None
+        self._encoder = imageio_ffmpeg.write_frames(
+            str(self.partial),
+            (width, height),
+            fps=fps,
+            codec="libx264",
+            pix_fmt_out="yuv420p",
+            macro_block_size=1,  # Video checked the sides are even; never let ffmpeg rescale the frames
+            ffmpeg_log_level="error",
+            output_params=["-f", "mp4"],  # the container by name, not by the file's .partial suffix
+        )
+        self._encoder.send(None)  # starts ffmpeg
+
+    def write(self, frame: np.ndarray) -> None:
+        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
+            raise RuntimeError(
+                f"the env rendered a {frame.dtype} frame of shape {frame.shape}, not ({self.height}, {self.width}, 3)"
+                " uint8"
+            )
+        try:
+            self._encoder.send(np.ascontiguousarray(frame))  # a rendered frame is a flipped view; ffmpeg reads bytes
+        except OSError as error:  # ffmpeg quit: a full disk, a folder it cannot write
+            raise PlayError(f"cannot write the video {self.path}: {first_line(error)}") from None
+        self.frames += 1
+
+    def finish(self) -> RecordedVideo:
+        """Close the encoder (ffmpeg writes the file's index) and put the file in place."""
+        self._encoder.close()
+        if not self.partial.is_file() or self.partial.stat().st_size == 0:
+            raise PlayError(f"ffmpeg wrote no video at {self.partial}")
+        os.replace(self.partial, self.path)
+        return RecordedVideo(self.path, self.frames, self.fps, self.width, self.height)
+
+    def abort(self) -> None:
+        self._encoder.close()
+        self.partial.unlink(missing_ok=True)
+
+
+# --- The OpenGL backend ----------------------------------------------------------------------------------------------
+
+GL_BACKENDS = ("egl", "osmesa")
+"""The offscreen backends tried, in order, when MUJOCO_GL is unset: EGL (hardware, or Mesa's software device) first."""
+
+USER_GL_BACKENDS = ("egl", "osmesa", "glfw")
+"""The MUJOCO_GL values gymnasium's MuJoCo renderer accepts (glfw: a window system's context)."""
+
+GL_LIBRARIES = {
+    "egl": ("libEGL.so.1", "libEGL.so"),
+    "osmesa": ("libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so"),
+    "glfw": (),  # the glfw package brings its own library
+}
+"""The shared libraries whose loading is each backend's cheap first check (any one of them)."""
+
+NO_GL_BACKEND = (
+    "cannot render a video: neither EGL nor OSMesa works here (MUJOCO_GL is unset); install libegl1 (EGL, with a GPU "
+    "driver or Mesa) or libosmesa6 (OSMesa, software rendering), or set MUJOCO_GL to a backend that works"
+)
+
+GL_PROBE_TIMEOUT = 60.0
+"""Seconds a backend's probe may take (under one on an idle machine: most of it importing mujoco)."""
+
+
+def choose_gl_backend(environ: Mapping[str, str], works: Callable[[str], bool], platform: str = sys.platform) -> str:
+    """The MUJOCO_GL backend to render with: the user's MUJOCO_GL if set, else the first of `GL_BACKENDS` that
+    `works`. Off Linux (no EGL nor OSMesa there) glfw, the window system's context. Raises `PlayError`."""
+    user = environ.get("MUJOCO_GL", "").strip().lower()
+    if user:
+        if user not in USER_GL_BACKENDS:
+            raise PlayError(f"MUJOCO_GL = {user!r}; rendering needs one of {', '.join(USER_GL_BACKENDS)}, or unset it")
+        if not works(user):
+            raise PlayError(
+                f"cannot render a video with MUJOCO_GL={user}: it does not work here; unset MUJOCO_GL to let dcrl "
+                "play try EGL then OSMesa, or install its library (libegl1 for egl, libosmesa6 for osmesa)"
+            )
+        return user
+    if not platform.startswith("linux"):
+        return "glfw"
+    for backend in GL_BACKENDS:
+        if works(backend):
+            return backend
+    raise PlayError(NO_GL_BACKEND)
+
+
+def select_gl_backend() -> str:
+    """Choose the backend (`choose_gl_backend` with `gl_backend_works`) and set MUJOCO_GL (and PYOPENGL_PLATFORM,
+    unless set, which PyOpenGL reads on its import) in this process. Run it before mujoco is imported."""
+    backend = choose_gl_backend(os.environ, gl_backend_works)
+    os.environ["MUJOCO_GL"] = backend
+    if backend in GL_BACKENDS:
+        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+    return backend
+
+
+def gl_backend_works(backend: str) -> bool:
+    """Whether MuJoCo can make an offscreen context with `backend` here: one of its libraries loads, then a fresh
+    interpreter (with this process's environment and MUJOCO_GL=backend) makes and frees an 8x8 context."""
+    names = GL_LIBRARIES.get(backend, ())
+    if names and not any(library_loads(name) for name in names):
+        return False  # the common "not installed": a millisecond, no interpreter started
+    environment = {**os.environ, "MUJOCO_GL": backend}
+    if backend in GL_BACKENDS:
+        environment.setdefault("PYOPENGL_PLATFORM", backend)  # a different one set by the user fails the probe
+    script = (
+        f"from mujoco.{backend} import GLContext\ncontext = GLContext(8, 8)\ncontext.make_current()\ncontext.free()\n"
+    )
+    try:
+        probe = subprocess.run(
+            [sys.executable, "-c", script],
+            env=environment,
+            stdin=subprocess.DEVNULL,
+            capture_output=True,
+            timeout=GL_PROBE_TIMEOUT,
+            check=False,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return probe.returncode == 0
+
+
+def library_loads(name: str) -> bool:
+    try:
+        ctypes.CDLL(name)
+    except OSError:
+        return False
+    return True

@@ -1,23 +1,39 @@
-"""`dcrl play`: a run's policy loaded from its run folder and played deterministically; `dcrl --version`."""
+"""`dcrl play`: a run's policy loaded from its run folder and played deterministically, and recorded into an mp4
+(`--video`); `dcrl --version`."""
 
 from __future__ import annotations
 
+import os
 import re
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
+import imageio_ffmpeg
 import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
 
 import dcrl
+import dcrl.play
 from dcrl.agent.policy import Policy
 from dcrl.checkpoint import load_checkpoint, save_atomically, snapshot_from_state
 from dcrl.cli import app
+from dcrl.config import RunConfig
 from dcrl.data import Episode
 from dcrl.envs import make_env
-from dcrl.play import PlayError, load_policy, newest_checkpoint, play
+from dcrl.play import (
+    GL_BACKENDS,
+    PlayError,
+    RecordedVideo,
+    Video,
+    choose_gl_backend,
+    gl_backend_works,
+    load_policy,
+    newest_checkpoint,
+    play,
+)
 from dcrl.runs import load_run_config, read_metrics
 from dcrl.services.learner.loop import TrainingLoop
 
@@ -199,8 +215,207 @@ def test_load_policy_is_exported_lazily(processes: ProcessOwner) -> None:
         "import dcrl\n"
         "light = not any(name in sys.modules for name in ('torch', 'gymnasium', 'mujoco'))\n"
         "import dcrl.play\n"
-        "print(light, dcrl.load_policy is dcrl.play.load_policy)\n"
+        "import dcrl.cli\n"
+        "no_simulator = not any(name in sys.modules for name in ('mujoco', 'gymnasium_robotics', 'OpenGL'))\n"
+        "print(light, dcrl.load_policy is dcrl.play.load_policy, no_simulator)\n"
     )
     result = processes.run([sys.executable, "-c", script], timeout=120)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["True", "True"]
+    # No simulator either: play_command chooses MUJOCO_GL after importing dcrl.play, before mujoco reads it.
+    assert result.stdout.split() == ["True", "True", "True"]
+
+
+# --- The OpenGL backend --------------------------------------------------------------------------------------------
+
+
+class Probe:
+    """A stand-in for `gl_backend_works`: the backends that work, and the order they were tried in."""
+
+    def __init__(self, *working: str) -> None:
+        self.working = set(working)
+        self.tried: list[str] = []
+
+    def __call__(self, backend: str) -> bool:
+        self.tried.append(backend)
+        return backend in self.working
+
+
+def test_without_mujoco_gl_egl_is_chosen_if_it_works_else_osmesa() -> None:
+    both = Probe("egl", "osmesa")
+    assert choose_gl_backend({}, both, "linux") == "egl" and both.tried == ["egl"]  # OSMesa not even tried
+    software = Probe("osmesa")
+    assert choose_gl_backend({"MUJOCO_GL": ""}, software, "linux") == "osmesa" and software.tried == ["egl", "osmesa"]
+    assert choose_gl_backend({}, Probe(), "darwin") == "glfw"  # no EGL nor OSMesa off Linux: the window system's
+
+
+def test_the_users_mujoco_gl_is_kept_when_it_works() -> None:
+    probe = Probe("egl", "osmesa")
+    assert choose_gl_backend({"MUJOCO_GL": "osmesa"}, probe, "linux") == "osmesa" and probe.tried == ["osmesa"]
+    assert choose_gl_backend({"MUJOCO_GL": " EGL "}, probe, "linux") == "egl"
+    with pytest.raises(PlayError, match="MUJOCO_GL=osmesa: it does not work here; unset MUJOCO_GL"):
+        choose_gl_backend({"MUJOCO_GL": "osmesa"}, Probe("egl"), "linux")  # never replaced behind the user's back
+    with pytest.raises(PlayError, match="MUJOCO_GL = 'vulkan'; rendering needs one of egl, osmesa, glfw"):
+        choose_gl_backend({"MUJOCO_GL": "vulkan"}, probe, "linux")
+
+
+def test_neither_backend_names_what_to_install() -> None:
+    with pytest.raises(PlayError) as error:
+        choose_gl_backend({}, Probe(), "linux")
+    message = str(error.value)
+    assert "\n" not in message and "libegl1" in message and "libosmesa6" in message
+
+
+def test_a_backend_whose_library_does_not_load_is_refused_without_starting_an_interpreter(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    started: list[object] = []
+    monkeypatch.setattr(dcrl.play, "library_loads", lambda name: False)
+    monkeypatch.setattr(dcrl.play.subprocess, "run", lambda *args, **kwargs: started.append(args))
+    assert not gl_backend_works("egl") and not gl_backend_works("osmesa")
+    assert started == []
+
+
+@pytest.fixture(scope="module")
+def gl_backend() -> str:
+    """The backend `dcrl play --video` renders with here (the user's MUJOCO_GL, else EGL, else OSMesa); the video
+    tests are skipped, saying why, only where none works."""
+    try:
+        return choose_gl_backend(os.environ, gl_backend_works)
+    except PlayError as error:
+        pytest.skip(f"no OpenGL backend renders offscreen here, so no video can be recorded: {error}")
+
+
+@pytest.fixture
+def rendering(gl_backend: str, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    """This process set up to render with `gl_backend`, as `select_gl_backend` sets it; undone after the test."""
+    monkeypatch.setenv("MUJOCO_GL", gl_backend)
+    if gl_backend in GL_BACKENDS and "PYOPENGL_PLATFORM" not in os.environ:
+        monkeypatch.setenv("PYOPENGL_PLATFORM", gl_backend)
+    yield gl_backend
+
+
+def test_no_backend_gives_exit_code_2_and_one_line_naming_what_to_install(
+    run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setattr(dcrl.play, "gl_backend_works", lambda backend: False)
+    output = one_error_line(["play", str(run), "--episodes", "1", "--video", str(tmp_path / "out.mp4")])
+    assert "neither EGL nor OSMesa works here" in output and "libegl1" in output and "libosmesa6" in output
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    output = one_error_line(["play", str(run), "--episodes", "1", "--video", str(tmp_path / "out.mp4")])
+    assert "MUJOCO_GL=egl: it does not work here" in output
+    assert not (tmp_path / "out.mp4").exists()
+
+
+# --- Recording -----------------------------------------------------------------------------------------------------
+
+
+def test_video_options_are_checked_before_anything_is_played(run: Path, tmp_path: Path) -> None:
+    mp4 = str(tmp_path / "out.mp4")
+    assert "it must be a .mp4 file" in one_error_line(["play", str(run), "--video", str(tmp_path / "out.avi")])
+    odd = one_error_line(["play", str(run), "--video", mp4, "--video-size", "481", "360"])
+    assert "video width = 481; it must be an even number of pixels from 16 to 4096" in odd
+    assert "video height = 8" in one_error_line(["play", str(run), "--video", mp4, "--video-size", "480", "8"])
+    assert "video fps = 0.0" in one_error_line(["play", str(run), "--video", mp4, "--fps", "0"])
+    (tmp_path / "folder.mp4").mkdir()
+    assert "is a folder" in one_error_line(["play", str(run), "--video", str(tmp_path / "folder.mp4")])
+    for wrong in (dict(width=0), dict(height=4098), dict(fps=float("nan")), dict(fps=-25.0)):
+        with pytest.raises(PlayError):
+            Video(tmp_path / "out.mp4", **wrong)  # type: ignore[arg-type]
+
+
+def first_episode(run: Path) -> Episode:
+    """The episode `dcrl play RUN --episodes 1` plays (the run's seed), played here without a video."""
+    config, policy = load_policy(run)
+    episodes: list[Episode] = []
+    play(config, policy, 1, config.seed, on_episode=lambda index, episode: episodes.append(episode))
+    return episodes[0]
+
+
+def test_the_cli_writes_a_video_of_the_episodes_frames(
+    run: Path, tmp_path: Path, gl_backend: str, processes: ProcessOwner
+) -> None:
+    """Through the real command, in a fresh process: the backend is chosen before anything imports mujoco."""
+    steps = len(first_episode(run).action)
+    out = tmp_path / "videos" / "out.mp4"  # a folder that does not exist yet
+    result = processes.run(
+        [sys.executable, "-m", "dcrl", "play", str(run), "--episodes", "1", "--video", str(out)], timeout=300
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    frames, seconds = imageio_ffmpeg.count_frames_and_secs(str(out))
+    assert frames == steps + 1 == 51  # the reset, then each of FetchReach's 50 steps
+    assert seconds == pytest.approx(51 / 25, abs=0.05)  # real time: the env's render_fps
+    assert f"video {out}: 51 frames, 480x360 at 25 fps, rendered with {gl_backend}" in result.stdout
+    assert sorted(path.name for path in out.parent.iterdir()) == ["out.mp4"]  # no .partial left
+
+
+def test_recording_does_not_change_the_episodes(run: Path, tmp_path: Path, rendering: str) -> None:
+    plain = CliRunner().invoke(app, ["play", str(run), "--episodes", "3"])
+    recorded = CliRunner().invoke(
+        app, ["play", str(run), "--episodes", "3", "--video", str(tmp_path / "three.mp4"), "--video-size", "96", "64"]
+    )
+    assert plain.exit_code == 0 and recorded.exit_code == 0, plain.output + recorded.output
+    video_lines = [line for line in lines(recorded.output) if line.startswith("video ")]
+    assert video_lines == [f"video {tmp_path / 'three.mp4'}: 153 frames, 96x64 at 25 fps, rendered with {rendering}"]
+    assert [line for line in lines(recorded.output) if not line.startswith("video ")] == lines(plain.output)
+    # And to the last bit, with a given goal too (PursueGoal under the recorder).
+    config, policy = load_policy(run)
+    for goal in (None, np.array([1.3, 0.75, 0.55])):
+        successes, without, _ = played(config, policy, goal, None)
+        again, with_video, videos = played(config, policy, goal, Video(tmp_path / "two.mp4", 64, 48, fps=10.0))
+        assert successes == again
+        for a, b in zip(without, with_video, strict=True):
+            np.testing.assert_array_equal(a.observation, b.observation)
+            np.testing.assert_array_equal(a.achieved_goal, b.achieved_goal)
+            np.testing.assert_array_equal(a.goal, b.goal)
+        (video,) = videos
+        assert video.frames == sum(len(episode.observation) for episode in without) == 102
+        assert imageio_ffmpeg.count_frames_and_secs(str(video.path)) == (102, pytest.approx(102 / 10, abs=0.1))
+
+
+def played(
+    config: RunConfig, policy: Policy, goal: np.ndarray | None, video: Video | None
+) -> tuple[list[bool], list[Episode], list[RecordedVideo]]:
+    """Two episodes of seed 5: their successes, the episodes, and the video written (if any)."""
+    episodes: list[Episode] = []
+    videos: list[RecordedVideo] = []
+    successes = play(
+        config, policy, 2, 5, goal, on_episode=lambda i, e: episodes.append(e), video=video, on_video=videos.append
+    )
+    return successes, episodes, videos
+
+
+def test_the_video_shows_the_scene_moving(run: Path, tmp_path: Path, rendering: str) -> None:
+    config, policy = load_policy(run)
+    path = tmp_path / "one.mp4"
+    play(config, policy, 1, config.seed, video=Video(path, 64, 48))
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    assert meta["size"] == (64, 48)
+    frames = np.stack([np.frombuffer(frame, np.uint8).reshape(48, 64, 3) for frame in reader])
+    assert frames.shape == (51, 48, 64, 3)
+    assert frames[0].std() > 10  # a picture, not a blank frame
+    moved = np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean()
+    assert moved > 1  # the trained arm reached away from where it started
+
+
+class Breaks:
+    """A policy that fails on its 10th action: a play cut short."""
+
+    version = 0
+
+    def __init__(self) -> None:
+        self.actions = 0
+
+    def act(self, observation: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        self.actions += 1
+        if self.actions == 10:
+            raise RuntimeError("cut short")
+        return np.zeros(4, dtype=np.float32)
+
+
+def test_a_play_cut_short_leaves_no_video(run: Path, tmp_path: Path, rendering: str) -> None:
+    config = load_run_config(run)
+    with pytest.raises(RuntimeError, match="cut short"):
+        play(config, Breaks(), 1, 0, video=Video(tmp_path / "cut.mp4", 32, 32))
+    assert list(tmp_path.iterdir()) == []
