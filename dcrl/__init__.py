@@ -1,5 +1,18 @@
-"""dcrl: density-based curriculum for multi-goal reinforcement learning with sparse rewards."""
+"""dcrl: density-based curriculum for multi-goal reinforcement learning with sparse rewards.
 
+The Python API, each name imported on first use (`import dcrl` loads neither torch nor the simulator):
+
+- `RunConfig`: every setting of a run (dcrl/config.py); `RunConfig.from_preset(name, settings)` builds one from a
+  preset (`preset_names()`, `preset_settings(name, env_id)`) with a partial config.json layout on top.
+- `Strategy`, `Ranking`: the values of `curriculum.strategy` and `curriculum.ranking`.
+- `train(config, serial=True, resume=False, overwrite=False) -> TrainResult`: what `dcrl train` does (dcrl/api.py).
+- `load_policy(run_dir) -> (RunConfig, Policy)`: a run's deterministic policy; `dcrl.play.play` plays it.
+- `load_run_config(run_dir)`, `read_metrics(run_dir)`, `EpochMetrics`: a run folder's config and epochs.
+- `ConfigError` (a ValueError): a setting or a run folder refused, with what is allowed; `RunFolderExistsError`, one
+  of them; `TrainingError`: a distributed run whose service stopped for good.
+"""
+
+import importlib
 import os
 from typing import TYPE_CHECKING, Any
 
@@ -13,14 +26,53 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
+    from dcrl.api import TrainingError as TrainingError
+    from dcrl.api import TrainResult as TrainResult
+    from dcrl.api import train as train
+    from dcrl.config import Ranking as Ranking
+    from dcrl.config import RunConfig as RunConfig
+    from dcrl.config import Strategy as Strategy
+    from dcrl.errors import ConfigError as ConfigError
     from dcrl.play import load_policy as load_policy
+    from dcrl.presets import preset_names as preset_names
+    from dcrl.presets import preset_settings as preset_settings
+    from dcrl.runs import EpochMetrics as EpochMetrics
+    from dcrl.runs import RunFolderExistsError as RunFolderExistsError
+    from dcrl.runs import load_run_config as load_run_config
+    from dcrl.runs import read_metrics as read_metrics
+
+_LAZY = {
+    "train": "dcrl.api",
+    "TrainResult": "dcrl.api",
+    "TrainingError": "dcrl.api",
+    "RunConfig": "dcrl.config",
+    "Strategy": "dcrl.config",
+    "Ranking": "dcrl.config",
+    "ConfigError": "dcrl.errors",
+    "load_policy": "dcrl.play",  # torch and the simulator
+    "preset_names": "dcrl.presets",
+    "preset_settings": "dcrl.presets",
+    "EpochMetrics": "dcrl.runs",
+    "RunFolderExistsError": "dcrl.runs",
+    "load_run_config": "dcrl.runs",
+    "read_metrics": "dcrl.runs",
+}
+"""Each exported name and the module that defines it, imported when the name is first used."""
+
+__all__ = ["__version__", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:
-    """`dcrl.load_policy` (dcrl/play.py), imported on first use: it needs torch and the simulator, and `import dcrl`
-    must stay light (the config and the wire contract load without them)."""
-    if name == "load_policy":
-        from dcrl.play import load_policy
+    """The exported names of `_LAZY`, each imported from its module on first use: `import dcrl` must stay light
+    (the config and the wire contract load without torch or the simulator, and the services' processes start
+    faster)."""
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dcrl' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later uses skip this function
+    return value
 
-        return load_policy
-    raise AttributeError(f"module 'dcrl' has no attribute {name!r}")
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})

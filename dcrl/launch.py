@@ -21,10 +21,20 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
-from dcrl.progress import DISTRIBUTED_COLUMNS, ProgressTable, StatusSnapshot, stall_note, status_cells, waiting_text
+from dcrl.progress import (
+    DISTRIBUTED_COLUMNS,
+    ProgressTable,
+    RateWindow,
+    StatusSnapshot,
+    eta_seconds,
+    stall_note,
+    status_cells,
+    waiting_text,
+)
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.runs import LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir
@@ -56,6 +66,7 @@ class Progress:
     last_episodes: float = 0.0
     last_updates: float = 0.0
     restarts: int = 0
+    env_step_rate: RateWindow = field(default_factory=RateWindow)  # of the learner's env steps, for the ETA
 
     def add(self, status: Status) -> None:
         self.statuses[(status.service, status.instance)] = status
@@ -79,6 +90,10 @@ class Progress:
         updates = self.counter("learner", "updates")
         rates = (episodes - self.last_episodes) / elapsed, (updates - self.last_updates) / elapsed
         self.last_line, self.last_steps, self.last_episodes, self.last_updates = now, steps, episodes, updates
+        total = int(self.counter("learner", "total_env_steps"))
+        self.env_step_rate.add(now, steps)
+        # A learner status without its budget (an older learner) has no time left to tell.
+        eta = eta_seconds(int(steps), total, self.env_step_rate.rate()) if total > 0 else None
         # Every instance's own count, the launcher's among them (it publishes a status like every service).
         rejected = int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
         # The learner counts every gap in an actor's sequence numbers, the written-off episodes too once the actor
@@ -88,7 +103,7 @@ class Progress:
         critic = [s.counters["critic_loss"] for s in self.of("learner") if "critic_loss" in s.counters]
         return StatusSnapshot(
             env_steps=int(steps),
-            total_env_steps=int(self.counter("learner", "total_env_steps")),
+            total_env_steps=total,
             episodes_per_second=rates[0],
             updates_per_second=rates[1],
             test_success=self.counter("learner", "test_success"),
@@ -101,6 +116,7 @@ class Progress:
             lost=lost,
             restarts=self.restarts,
             stalled_seconds=max(self.counter("learner", "stalled_seconds"), 0.0),
+            eta_seconds=eta,
         )
 
     def show(self, table: ProgressTable) -> None:
@@ -157,7 +173,8 @@ class LocalRun:
         """Start every service; with `resume` the learner and the curriculum continue from their checkpoints."""
         self.path.mkdir(parents=True, exist_ok=True)
         (self.path / "config.json").write_text(json.dumps(self.config.to_dict(), indent=2) + "\n")
-        environment = {**os.environ, PARENT_PID_VARIABLE: str(os.getpid())}
+        # Unbuffered: whatever a service prints reaches its log as it happens, not at exit (or never, if killed).
+        environment = {**os.environ, PARENT_PID_VARIABLE: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
         logs = self.path / "logs"
         logs.mkdir(exist_ok=True)
         self.checkpoint("launches").parent.mkdir(parents=True, exist_ok=True)
@@ -194,22 +211,36 @@ def run_local(
     progress_interval: float = 2.0,
     resume: bool = False,
     overwrite: bool = False,
+    out: TextIO | None = None,
 ) -> int:
-    """Run the whole system on this machine until the step budget, Ctrl-C or a failed service; the exit code.
+    """Run the whole system on this machine until the step budget, Ctrl-C or a failed service; the exit code: 0 done,
+    1 a service stopped for good, 130 stopped by SIGINT or SIGTERM (continue with `resume`).
 
-    A new run refuses a folder that holds one (unless `overwrite`); `resume` continues the run in the folder.
+    A new run refuses a folder that holds one (unless `overwrite`); `resume` continues the run in the folder. The
+    progress table and the launcher's messages go to `out` (stdout when None); logs/ gets each service's output and
+    its log at INFO (curriculum.log, learner.log, actors.log) and the launcher's own (launcher.log).
     """
+    from dcrl.api import LAUNCHER_LOG, record_logs
+
     path = path or config.run_dir or default_run_dir(config)
     if resume:
         if not (path / "checkpoints" / LEARNER_CHECKPOINT).is_file():
             raise ConfigError(f"--resume: {path} has no {LEARNER_CHECKPOINT} (was it a --serial run?)")
     else:
-        check_new_run_folder(path, overwrite)
+        check_new_run_folder(path, overwrite)  # before the log opens: --overwrite clears logs/
+    with record_logs(path / "logs" / LAUNCHER_LOG):
+        return _run_local(config, path, progress_interval, resume, out if out is not None else sys.stdout)
+
+
+def _run_local(config: RunConfig, path: Path, progress_interval: float, resume: bool, out: TextIO) -> int:
+    def say(text: str) -> None:
+        log.info("%s", text)
+        print(text, file=out, flush=True)
+
     local = LocalRun(config, path)
-    print(
+    say(
         f"run {local.run}: {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}, "
-        f"{config.actor.n_actors} actors, loopback port {local.port}; folder {path}",
-        flush=True,
+        f"{config.actor.n_actors} actors, loopback port {local.port}; folder {path}"
     )
     session = SessionConfig(loopback_port=local.port)
     code = 0
@@ -230,7 +261,7 @@ def run_local(
             statuses = Inbox("launcher status", capacity=1024)
             runtime.subscribe(runtime.keys.all_status, statuses.callback)
             progress = Progress()
-            table = ProgressTable(DISTRIBUTED_COLUMNS)  # stdout: coloured on a terminal, plain text in a log
+            table = ProgressTable(DISTRIBUTED_COLUMNS, file=out)  # coloured on a terminal, plain text in a log
             next_line = time.monotonic() + progress_interval
             try:
                 while not runtime.should_stop() and not interrupted.is_set():
@@ -244,23 +275,24 @@ def run_local(
                         next_line += progress_interval
                         progress.show(table)
                     for event in local.supervisor.poll():
-                        print(f"{event.child} {event.what}: {event.detail}", flush=True)
+                        say(f"{event.child} {event.what}: {event.detail}")
                         progress.restarts = local.supervisor.restarts
                     # Its own rejections (status messages it could not decode) and the restarts, for monitors.
                     runtime.publish_status({"restarts": float(local.supervisor.restarts)})
                     if local.supervisor.finished("learner"):
+                        log.info("the learner finished: stopping the run")
                         runtime.publish_stop("done")
                         break
                     early = [c.name for c in local.supervisor.children.values() if c.finished or c.gave_up]
                     if early:
                         code = 1
-                        print(f"{', '.join(early)} stopped for good; logs in {path / 'logs'}", flush=True)
+                        say(f"{', '.join(early)} stopped for good; logs in {path / 'logs'}")
                         runtime.publish_stop("a service exited")
                         break
             except KeyboardInterrupt:
                 interrupted.set()
             if interrupted.is_set():
-                print("interrupted: stopping every service (each checkpoints as it stops)", flush=True)
+                say("interrupted: stopping every service (each checkpoints as it stops)")
                 runtime.publish_stop("interrupted by user")
                 code = 130
             progress.show(table)
@@ -270,7 +302,8 @@ def run_local(
             signal.signal(signum, handler)
     summary = path / "metrics.csv"
     if summary.is_file():
-        print(f"metrics: {summary}", flush=True)
+        say(f"metrics: {summary}")
     if code == 130:
-        print(f"continue with: dcrl train --resume {path}", flush=True)
+        say(f"continue with: dcrl train --resume {path}")
+    log.info("exit code %d", code)
     return code
