@@ -3,7 +3,13 @@
 Layout of `<run_dir>/`:
     config.json        the resolved RunConfig (every default filled in), enough to repeat the run
     metrics.csv        one row per evaluation epoch, columns in `METRIC_COLUMNS`
-    events.out.tfevents.*  the same scalars for TensorBoard (`tensorboard --logdir runs/`)
+    events.out.tfevents.*  the same scalars for TensorBoard (`tensorboard --logdir runs/`), and each epoch's goal
+                       view (`curriculum/goals`) of a serial run; all at global step = env steps
+    updates/           TensorBoard events of each window of updates (`updates/...`, global step = updates): a
+                       folder of its own because a resumed writer purges every later step of its folder, and steps
+                       in updates and in env steps would purge each other's
+    curriculum/        TensorBoard events of the curriculum service's goal views (distributed runs)
+    goals/             each epoch's goal view, `epoch_<NNNN>.npz` (`dcrl.goal_scatter`)
     checkpoints/       resume checkpoints (below) and learner checkpoints without replay, `step_<env_steps>.pt`
     logs/              each service's log (embedded runs)
 
@@ -19,10 +25,13 @@ import os
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
+
+if TYPE_CHECKING:
+    from dcrl.goal_scatter import GoalView
 
 SERIAL_CHECKPOINT = "resume.pt"
 LEARNER_CHECKPOINT = "learner-resume.pt"
@@ -140,6 +149,67 @@ def _mean(total: float, count: int) -> float:
     return total / count if count else 0.0
 
 
+@dataclass(frozen=True)
+class UpdateWindow:
+    """The means of a window of consecutive updates, for TensorBoard (`updates/...` at global step `last_update`)."""
+
+    first_update: int
+    """The learner's updates before the window."""
+    last_update: int
+    """The learner's updates at its end."""
+    critic_loss: float
+    actor_loss: float
+    mean_q: float
+    updates_per_second: float
+    """The window's updates per wall second from its start to its end (everything in between counted, as in
+    metrics.csv's updates_per_second: the rate a run progresses at, not the bare rate of the updates)."""
+
+    def scalars(self) -> dict[str, float]:
+        return {
+            "critic_loss": self.critic_loss,
+            "actor_loss": self.actor_loss,
+            "mean_q": self.mean_q,
+            "updates_per_second": self.updates_per_second,
+        }
+
+
+class UpdateWindowTally:
+    """Sums over the open window of updates; `add` closes it once it holds `every` updates or more.
+
+    The windows end only between two bulks of updates (a bulk's losses reach the host as one mean), so a window
+    holds at least `every` updates: at most one log per `every` updates, whatever the bulks' sizes.
+    """
+
+    def __init__(self, first_update: int, every: int) -> None:
+        if every < 1:
+            raise ValueError(f"an update window needs every >= 1 updates, got {every}")
+        self.every = every
+        self._start(first_update)
+
+    def _start(self, first_update: int) -> None:
+        self.first_update = first_update
+        self.started = time.perf_counter()
+        self.tally = EpochTally(started=self.started)
+
+    def add(self, critic_loss: float, actor_loss: float, mean_q: float, updates: int) -> UpdateWindow | None:
+        """Add a bulk of `updates` updates with these means; the window it closes, if it closes one."""
+        tally = self.tally
+        tally.add_update(critic_loss, actor_loss, mean_q, updates)
+        if tally.updates < self.every:
+            return None
+        last = self.first_update + tally.updates
+        window = UpdateWindow(
+            first_update=self.first_update,
+            last_update=last,
+            critic_loss=_mean(tally.critic_loss, tally.updates),
+            actor_loss=_mean(tally.actor_loss, tally.updates),
+            mean_q=_mean(tally.mean_q, tally.updates),
+            updates_per_second=tally.updates / max(time.perf_counter() - self.started, 1e-9),
+        )
+        self._start(last)
+        return window
+
+
 def next_evaluation(last_evaluated_at: int, every: int, budget: int) -> int:
     """The env steps of the next evaluation: the next multiple of `every` after the last one, or the budget's end.
 
@@ -170,6 +240,7 @@ class RunFolder:
         self.path = path
         self.checkpoints = path / "checkpoints"
         resuming = _resume_at >= 0
+        self._resuming = resuming
         if not resuming:
             check_new_run_folder(path, overwrite)
         self.checkpoints.mkdir(parents=True, exist_ok=True)
@@ -182,6 +253,10 @@ class RunFolder:
             writer.writeheader()
             writer.writerows(kept)
         os.replace(temporary, path / "metrics.csv")
+        if resuming:
+            from dcrl.goal_scatter import prune_goal_views
+
+            prune_goal_views(path, _resume_at)  # the epochs after the checkpoint are done again
         self._csv_file = (path / "metrics.csv").open("a", newline="")
         self._csv = csv.DictWriter(self._csv_file, fieldnames=METRIC_COLUMNS)
         self._tensorboard = None
@@ -190,6 +265,7 @@ class RunFolder:
 
             # purge_step drops events logged after the checkpoint by the run that was stopped.
             self._tensorboard = SummaryWriter(log_dir=str(path), purge_step=_resume_at + 1 if resuming else None)
+        self._updates_tensorboard: Any = None  # opened by the first window: its purge step is in updates
 
     @classmethod
     def resume(cls, path: Path, config: RunConfig, env_steps: int, tensorboard: bool = True) -> RunFolder:
@@ -211,6 +287,27 @@ class RunFolder:
                     self._tensorboard.add_scalar(f"dcrl/{name}", value, global_step=metrics.env_steps)
             self._tensorboard.flush()
 
+    def log_update_window(self, window: UpdateWindow) -> None:
+        """A window's means as `updates/<name>` at global step = the learner's updates, in `updates/`."""
+        if self._tensorboard is None:
+            return
+        if self._updates_tensorboard is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            # A resumed run's first window starts at the checkpoint's updates: later steps are the stopped run's.
+            purge = window.first_update + 1 if self._resuming else None
+            self._updates_tensorboard = SummaryWriter(
+                log_dir=str(self.path / "updates"), purge_step=purge, flush_secs=10
+            )
+        for name, value in window.scalars().items():
+            self._updates_tensorboard.add_scalar(f"updates/{name}", value, global_step=window.last_update)
+
+    def log_goal_view(self, view: GoalView) -> None:
+        """The epoch's goal view into `goals/` and, as an image, into the events (`curriculum/goals`)."""
+        from dcrl.goal_scatter import write_goal_view
+
+        write_goal_view(view, self.path, self._tensorboard)
+
     def checkpoint_path(self, env_steps: int) -> Path:
         return self.checkpoints / f"step_{env_steps:09d}.pt"
 
@@ -218,6 +315,8 @@ class RunFolder:
         self._csv_file.close()
         if self._tensorboard is not None:
             self._tensorboard.close()
+        if self._updates_tensorboard is not None:
+            self._updates_tensorboard.close()
 
 
 class RunFolderExistsError(ConfigError):
@@ -252,7 +351,7 @@ def _clear_run(path: Path) -> None:
         (path / name).unlink(missing_ok=True)
     for events in path.glob("events.out.tfevents.*"):
         events.unlink()
-    for folder in ("checkpoints", "logs"):
+    for folder in ("checkpoints", "logs", "goals", "updates", "curriculum"):
         shutil.rmtree(path / folder, ignore_errors=True)
 
 

@@ -8,6 +8,10 @@ them all, trains every update they are owed at once and hands its actors the new
 (`service.py`) inserts the episodes its ledger received over Zenoh one at a time as `may_insert` allows, trains the
 updates owed in bulks that end at each broadcast, and publishes weights, test results and metrics. Both evaluate on
 `evaluation_due` and stop on `finished`, so a learning curve in env steps follows the same rules in either mode.
+
+Besides each epoch's row, the run folder gets the means of every window of `broadcast_every_updates` updates (the
+paper's cycle of 40 updates, and the learner service's bulks end at its broadcasts, so each window is one broadcast
+interval): a view of training between two evaluations, which are minutes or hours apart.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from dcrl.checkpoint import save_atomically
 from dcrl.config import RunConfig
 from dcrl.data import Episode
 from dcrl.envs import make_env, make_reward_function
-from dcrl.runs import EpochMetrics, EpochTally, RunFolder, next_evaluation
+from dcrl.runs import EpochMetrics, EpochTally, RunFolder, UpdateWindowTally, next_evaluation
 from dcrl.seeding import evaluation_env_seed, evaluation_rng
 
 from .learner import Learner
@@ -45,6 +49,9 @@ class TrainingLoop:
         self.last_eval_steps = -1
         self.next_checkpoint = self.config.schedule.checkpoint_every_env_steps
         self.tally = EpochTally()
+        self.update_window = UpdateWindowTally(0, self.config.schedule.broadcast_every_updates)
+        self.episode_observers: list[Callable[[Episode], None]] = []
+        """Called with every inserted episode, after the loop took it in (the serial trainer's goal recorder)."""
         self.seconds_before = 0.0  # wall time of the run before this process resumed it
         self._started = time.perf_counter()
         self._saved_at: tuple[int, int, int] | None = None
@@ -75,6 +82,8 @@ class TrainingLoop:
         self.tally.add_episode(episode.success, episode.exploration, policy_lag)
         self.env_steps += episode.length
         self.episodes += 1
+        for observe in self.episode_observers:
+            observe(episode)
 
     @property
     def updates_owed(self) -> int:
@@ -90,6 +99,9 @@ class TrainingLoop:
         metrics = self.learner.update_many(updates)
         self.tally.add_update(metrics.critic_loss, metrics.actor_loss, metrics.mean_q, metrics.updates)
         self.limiter.sample(updates * self.config.ddpg.batch_size)
+        window = self.update_window.add(metrics.critic_loss, metrics.actor_loss, metrics.mean_q, metrics.updates)
+        if window is not None and self.run_folder is not None:
+            self.run_folder.log_update_window(window)
 
     # --- evaluate and stop -----------------------------------------------------------------------------------------
 
@@ -175,6 +187,8 @@ class TrainingLoop:
         self.eval_rng.bit_generator.state = state["eval_rng"]
         self.seconds_before = float(state["wall_seconds"])
         self._started = time.perf_counter()
+        # Windows are for TensorBoard only, so not saved: the first one of a resumed run starts at the checkpoint.
+        self.update_window = UpdateWindowTally(self.learner.updates, self.config.schedule.broadcast_every_updates)
         self._saved_at = (self.env_steps, self.learner.updates, self.last_eval_steps)
 
     def close(self) -> None:
