@@ -16,6 +16,11 @@ them silently (the longer, say) would hide that the folders disagree, so the use
 
 The pure part (reading a run into a `Run`, grouping, labels, aggregation) is separate from the figure
 (`plot_curves`) with matplotlib.
+
+A caller that knows which runs make a curve (an experiment grid: a strategy and a named variant of its settings,
+dcrl/experiment.py) groups them itself and names the curve: `labelled_curves` takes the runs by label, averages
+them per task the same way, and `draw_curves` keeps the caller's order of panels and one colour per label across
+panels; `save_figure` writes a figure in several formats at once (PNG to look at, PDF for a paper).
 """
 
 from __future__ import annotations
@@ -297,12 +302,14 @@ def describe(curve: Curve) -> str:
     )
 
 
-def panels(curves: Sequence[Curve]) -> list[tuple[str, list[Curve]]]:
-    """The curves by task, one panel each, tasks in sorted order."""
+def panels(curves: Sequence[Curve], task_order: Sequence[str] | None = None) -> list[tuple[str, list[Curve]]]:
+    """The curves by task, one panel each: tasks in `task_order` (then any others, sorted), else in sorted order."""
     by_task: dict[str, list[Curve]] = {}
     for curve in curves:
         by_task.setdefault(curve.env_id, []).append(curve)
-    return sorted(by_task.items())
+    order = list(dict.fromkeys(task_order or ()))
+    rank = {task: index for index, task in enumerate(order)}
+    return sorted(by_task.items(), key=lambda item: (rank.get(item[0], len(rank)), item[0]))
 
 
 def marker_for(curve: Curve) -> str | None:
@@ -314,6 +321,51 @@ def legend_label(curve: Curve) -> str:
     seeds = f"{len(curve.seeds)} seed" + ("s" if len(curve.seeds) != 1 else "")
     runs = f", {len(curve.folders)} runs" if len(curve.folders) != len(curve.seeds) else ""
     return f"{curve.label} ({seeds}{runs})"
+
+
+def labelled_curves(runs_by_label: Mapping[str, Sequence[Run]]) -> list[Curve]:
+    """One curve per label and task: the mean and standard error of that label's runs of the task, named `label`.
+
+    For a caller that decides itself which runs a curve averages (an experiment grid's strategy and variant), so the
+    label is its name for them and carries no settings. Curves come in the order of the labels, then by task. Two runs
+    of one label and task with the same seed are refused, naming both folders, as `group_runs` refuses them; runs of
+    one label and task that share no env step are refused (ValueError naming them). A label without runs has no
+    curve.
+    """
+    curves = []
+    for label, runs in runs_by_label.items():
+        by_task: dict[str, list[Run]] = {}
+        for run in runs:
+            by_task.setdefault(run.env_id, []).append(run)
+        for env_id in sorted(by_task):
+            members = sorted(by_task[env_id], key=lambda run: (run.seed, str(run.folder)))
+            for first, second in zip(members, members[1:], strict=False):
+                if first.seed == second.seed:
+                    raise ValueError(
+                        f"{first.folder} and {second.folder} are both seed {first.seed} of {label} on {env_id}: "
+                        "pass only one of them"
+                    )
+            try:
+                steps, mean, error = mean_and_standard_error([run.points for run in members])
+            except ValueError:
+                folders = ", ".join(f"{run.folder} ({_steps_range(run)})" for run in members)
+                raise ValueError(
+                    f"the runs of {label} on {env_id} share no env-step point to average at: {folders}"
+                ) from None
+            curves.append(
+                Curve(
+                    label,
+                    env_id,
+                    steps,
+                    mean,
+                    error,
+                    tuple(run.seed for run in members),
+                    tuple(run.folder for run in members),
+                    (),
+                    max(len(run.points) for run in members),
+                )
+            )
+    return curves
 
 
 def load_curves(run_dirs: Sequence[Path], merge_settings: bool = False, skip_empty: bool = False) -> list[Curve]:
@@ -351,27 +403,36 @@ def preset_epoch_env_steps(run_dirs: Sequence[Path]) -> int:
 # --- the figure -----------------------------------------------------------------------------------------------------
 
 
-def draw_curves(curves: Sequence[Curve], title: str = "", epoch_env_steps: int | None = None) -> Figure:
+def draw_curves(
+    curves: Sequence[Curve],
+    title: str = "",
+    epoch_env_steps: int | None = None,
+    task_order: Sequence[str] | None = None,
+    colors: Mapping[str, str] | None = None,
+) -> Figure:
     """The figure of the curves: one panel per task, each curve its mean and a band of +- one standard error.
 
     A curve with fewer than `MIN_POINTS_WITHOUT_MARKERS` points is drawn with markers and error bars instead of a
     band (a band over one point has no width). With one panel, `title` (default the task) titles it; with several,
     each panel is titled by its task and `title`, if any, titles the figure. With `epoch_env_steps` the x axis counts
-    epochs of that many env steps, as the paper's figures do.
+    epochs of that many env steps, as the paper's figures do. Panels follow `task_order` (`panels`); `colors` gives
+    a curve's colour by its label, so that one method has one colour in every panel even where another method has
+    no curve (without it, each panel takes matplotlib's colour cycle from its first curve).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    by_task = panels(curves)
+    by_task = panels(curves, task_order)
     figure, grid = plt.subplots(1, len(by_task), figsize=(5.0 * len(by_task), 3.6), sharey=True, squeeze=False)
     for axes, (env_id, panel) in zip(grid[0], by_task, strict=True):
         for curve in panel:
             x = curve.env_steps / epoch_env_steps if epoch_env_steps else curve.env_steps
             marker = marker_for(curve)
+            color = (colors or {}).get(curve.label)
             if marker is None:
-                line = axes.plot(x, curve.mean, label=legend_label(curve))[0]
+                line = axes.plot(x, curve.mean, label=legend_label(curve), color=color)[0]
                 axes.fill_between(
                     x,
                     curve.mean - curve.standard_error,
@@ -389,6 +450,7 @@ def draw_curves(curves: Sequence[Curve], title: str = "", epoch_env_steps: int |
                     markersize=4,
                     capsize=3,
                     label=legend_label(curve),
+                    color=color,
                 )
         axes.set_title(title if title and len(by_task) == 1 else env_id)
         axes.set_xlabel(f"epoch ({epoch_env_steps:,d} env steps)" if epoch_env_steps else "env steps")
@@ -410,3 +472,22 @@ def plot_curves(curves: Sequence[Curve], title: str, out: Path, epoch_env_steps:
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=150)
     plt.close(figure)
+
+
+def save_figure(figure: Figure, out: Path, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
+    """`figure` as one file per format, `out` with each format's suffix (`fig3` -> fig3.png, fig3.pdf); then closed.
+
+    PNG to look at, PDF (vector) for a paper: the same drawing, so they never disagree.
+    """
+    import matplotlib.pyplot as plt
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    written = []
+    try:
+        for suffix in formats:
+            path = out.with_name(f"{out.name}.{suffix}")
+            figure.savefig(path, dpi=150)
+            written.append(path)
+    finally:
+        plt.close(figure)
+    return written
