@@ -8,7 +8,6 @@ layout of `config.json` in a run folder), then the flags. Every command that tak
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import sys
@@ -22,8 +21,10 @@ from typer.core import TyperCommand, TyperOption
 from typer.main import _get_param
 from typer.models import ParamMeta
 
+from dcrl import api
 from dcrl.config import RunConfig, shown_defaults
 from dcrl.errors import ConfigError
+from dcrl.experiment import experiment_app
 from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names
 from dcrl.settings import DeclaredSetting, declared_settings, to_plain
 
@@ -53,7 +54,11 @@ def options(
 
 
 ConfigFile = Annotated[
-    Path | None, typer.Option("--config", help="TOML or JSON file of settings (layout of a run's config.json).")
+    Path | None,
+    typer.Option(
+        "--config",
+        help="TOML or JSON file of settings (layout of a run's config.json). Default: none: the preset's settings.",
+    ),
 ]
 
 
@@ -177,16 +182,42 @@ def fail(message: str) -> typer.Exit:
 def train(
     ctx: typer.Context,
     config_file: ConfigFile = None,
-    serial: Annotated[bool, typer.Option("--serial", help="All components in one process, no Zenoh.")] = False,
+    serial: Annotated[
+        bool,
+        typer.Option(
+            "--serial", help="All components in one process, no Zenoh. Default: off: the services as processes."
+        ),
+    ] = False,
     resume: Annotated[
         Path | None,
         typer.Option(
-            help="Continue the stopped run in this folder with its own config.json (only --steps may change)."
+            help="Continue the stopped run in this folder with its own config.json (only --steps and --device may "
+            "change). Default: none: a new run."
         ),
     ] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run already in --run-dir.")] = False,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite",
+            help="Replace the run already in --run-dir. Default: off: a folder that holds a run is refused.",
+        ),
+    ] = False,
+    progress_interval: Annotated[
+        float,
+        typer.Option(
+            "--progress-interval",
+            min=0.0,
+            help="Seconds between progress rows (serial: checked after each round, 0 a row after every round). "
+            "Default: 2.0.",
+            show_default=False,
+        ),
+    ] = 2.0,
 ) -> None:
-    """Train on this machine: curriculum, learner and actors, with live progress and a run folder."""
+    """Train on this machine: curriculum, learner and actors, with live progress and a run folder.
+
+    Exit code 0 when the run finished, 2 for a setting or folder refused before anything started, 130 when SIGINT
+    or SIGTERM stopped it (with a checkpoint: continue with --resume), 1 when a service stopped for good.
+    """
     given = given_settings(ctx)
     if resume is not None:
         refused = [entry.flag for name, (entry, _) in given.items() if name not in RESUME_MAY_CHANGE]
@@ -198,44 +229,31 @@ def train(
             raise fail(
                 f"--resume continues a run with its own config.json; it takes only --steps and --device, not {refused}"
             )
-        try:
-            config = resumed_config(resume, as_overrides(given))
-        except ConfigError as error:
-            raise fail(str(error)) from None
-        if serial:
-            run_serial(config, resume=True)
-            return
-        from dcrl.launch import run_local
-
-        try:
-            code = run_local(config, resume=True)
-        except ConfigError as error:
-            raise fail(str(error)) from None
-        raise typer.Exit(code=code)
     try:
-        config = build_config(config_file, as_overrides(given), actors_share_machine=not serial)
-        config.check_device()  # all of this run's services start on this machine, the learner among them
+        if resume is not None:
+            config = resumed_config(resume, as_overrides(given))
+        else:
+            config = build_config(config_file, as_overrides(given), actors_share_machine=not serial)
     except ConfigError as error:
         raise fail(str(error)) from None
-    if config.run_dir is None:
-        from dcrl.runs import default_run_dir
-
-        config = dataclasses.replace(config, run_dir=default_run_dir(config))
     if serial:
-        run_serial(config, overwrite=overwrite)
-    else:
-        from dcrl.launch import run_local
+        run_serial(config, resume=resume is not None, overwrite=overwrite, progress_interval=progress_interval)
+        return
+    try:
+        result = api.train(
+            config, serial=False, resume=resume is not None, overwrite=overwrite, progress_interval=progress_interval
+        )
+    except ConfigError as error:
+        raise fail(str(error)) from None
+    except api.TrainingError:
+        raise typer.Exit(code=1) from None  # the launcher said which service, and where its logs are
+    if result.stopped:
+        raise typer.Exit(code=130)
 
-        try:
-            code = run_local(config, overwrite=overwrite)
-        except ConfigError as error:
-            raise fail(str(error)) from None
-        raise typer.Exit(code=code)
 
-
-RESUME_MAY_CHANGE = ("schedule.total_env_steps", "device")
-"""What --resume takes on top of the run's own config.json: a further step budget, and the learner's device
-(checkpoints hold host tensors, so a run started on a GPU continues on a CPU)."""
+RESUME_MAY_CHANGE = api.RESUME_MAY_CHANGE
+"""What --resume takes on top of the run's own config.json: a further step budget, and the learner's device; the
+API's rule (`dcrl.api.train(..., resume=True)` checks it again)."""
 
 
 def resumed_config(run_dir: Path, overrides: dict[str, Any]) -> RunConfig:
@@ -247,63 +265,17 @@ def resumed_config(run_dir: Path, overrides: dict[str, Any]) -> RunConfig:
     return RunConfig.from_dict(data).resolved()
 
 
-def run_serial(config: RunConfig, resume: bool = False, overwrite: bool = False) -> None:
-    """A serial run in config.run_dir; SIGINT or SIGTERM stop it after the current round with a checkpoint."""
-    import signal
-
-    from dcrl.progress import SERIAL_COLUMNS, ProgressTable, epoch_cells
-    from dcrl.runs import SERIAL_CHECKPOINT, RunFolder
-    from dcrl.serial import SerialTrainer
-
-    assert config.run_dir is not None
-    path = config.run_dir
-    trainer = SerialTrainer(config)
+def run_serial(
+    config: RunConfig, resume: bool = False, overwrite: bool = False, progress_interval: float = 2.0
+) -> None:
+    """A serial run in config.run_dir (`dcrl.api.train`); SIGINT or SIGTERM stop it after the current round with a
+    checkpoint, and the command then exits 130, so a queue can tell a stopped run from a finished one (0)."""
     try:
-        if resume:
-            checkpoint = path / "checkpoints" / SERIAL_CHECKPOINT
-            if not checkpoint.is_file():
-                raise fail(f"{path} has no serial checkpoint ({checkpoint}); was it started without --serial?")
-            try:
-                trainer.resume(checkpoint)
-            except ValueError as error:
-                raise fail(str(error)) from None
-            run = RunFolder.resume(path, trainer.config, trainer.env_steps)
-            verb = f"resuming at {trainer.env_steps:,d} env steps"
-        else:
-            run = RunFolder(path, trainer.config, overwrite=overwrite)
-            verb = "serial run"
+        result = api.train(config, serial=True, resume=resume, overwrite=overwrite, progress_interval=progress_interval)
     except ConfigError as error:
-        trainer.close()
         raise fail(str(error)) from None
-    except BaseException:
-        trainer.close()
-        raise
-    trainer.run_folder = run
-    typer.echo(f"{verb} of {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}: {path}")
-    stopping: list[str] = []
-
-    def request_stop(signum: int, frame: object) -> None:
-        if stopping:  # a second signal: stop now, keeping the last checkpoint on disk
-            raise KeyboardInterrupt
-        stopping.append(signal.Signals(signum).name)
-        typer.echo(f"{stopping[0]}: stopping after this round with a checkpoint (again to stop at once)", err=True)
-
-    previous = {signum: signal.signal(signum, request_stop) for signum in (signal.SIGINT, signal.SIGTERM)}
-    table = ProgressTable(SERIAL_COLUMNS)  # one row per epoch on stdout, coloured only on a terminal
-    try:
-        trainer.run(on_epoch=lambda metrics: table.row(epoch_cells(metrics)), stop_early=lambda: bool(stopping))
-    except KeyboardInterrupt:
-        typer.echo("interrupted: the run folder holds every finished epoch and the last checkpoint", err=True)
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
-        trainer.close()
-        run.close()
-    history = trainer.history
-    if stopping:
-        typer.echo(f"stopped at {trainer.env_steps:,d} env steps; continue with: dcrl train --serial --resume {path}")
-    if history:
-        typer.echo(f"final test success {history[-1].test_success:.2f} after {history[-1].env_steps:,d} env steps")
+    if result.stopped:
+        raise typer.Exit(code=130)
 
 
 @app.command()
@@ -607,14 +579,38 @@ def play_command(
         tuple[float, float, float] | None,
         typer.Option("--goal", help="Pursue this goal X Y Z (metres) in every episode instead of the task's."),
     ] = None,
+    video: Annotated[
+        Path | None,
+        typer.Option(
+            "--video",
+            help="Also record the episodes into this .mp4 (H.264), one file, episode after episode: T+1 frames for "
+            "an episode of T steps (its reset, then each step; 51 for a 50-step episode). The episodes and their "
+            "successes are those played without --video. Renders offscreen with MUJOCO_GL if set, else EGL, else "
+            "OSMesa.",
+        ),
+    ] = None,
+    video_size: Annotated[
+        tuple[int, int],
+        typer.Option("--video-size", help="Frame width and height W H of the video, in pixels, both even."),
+    ] = (480, 360),
+    fps: Annotated[
+        float | None,
+        typer.Option("--fps", help="Video frame rate, > 0. Default: the env's, real time (25 for Fetch)."),
+    ] = None,
 ) -> None:
-    """Play a run's deterministic policy on its task: each episode's success, then the success rate."""
+    """Play a run's deterministic policy on its task: each episode's success, then the success rate; with --video,
+    record the episodes into an mp4."""
     import numpy as np
 
     from dcrl.data import Episode
-    from dcrl.play import PlayError, load_policy, newest_checkpoint, play
+    from dcrl.play import PlayError, RecordedVideo, Video, load_policy, newest_checkpoint, play, select_gl_backend
 
+    recording: Video | None = None
+    backend = ""
     try:
+        if video is not None:
+            recording = Video(video, *video_size, fps=fps)
+            backend = select_gl_backend()  # before anything imports mujoco, which reads MUJOCO_GL once
         config, policy = load_policy(run_dir, checkpoint)
         played = checkpoint if checkpoint is not None else newest_checkpoint(run_dir)
     except PlayError as error:
@@ -632,8 +628,14 @@ def play_command(
             f"goal {goal_text}  final distance {distance:.3f}"
         )
 
+    def report_video(written: RecordedVideo) -> None:
+        typer.echo(
+            f"video {written.path}: {written.frames} frames, {written.width}x{written.height} at {written.fps:g} fps, "
+            f"rendered with {backend}"
+        )
+
     try:
-        successes = play(config, policy, count, seed, goal, on_episode=report)
+        successes = play(config, policy, count, seed, goal, on_episode=report, video=recording, on_video=report_video)
     except ValueError as error:
         raise fail(str(error)) from None
     typer.echo(f"success rate {sum(successes) / count:.2f} ({sum(successes)}/{count}) on {config.env_id}")
@@ -705,6 +707,7 @@ secure_app = typer.Typer(
     no_args_is_help=True, help="A secured deployment: mutual TLS, passwords and access control on the router."
 )
 app.add_typer(secure_app, name="secure")
+app.add_typer(experiment_app, name="experiment")
 
 
 @secure_app.command("init")

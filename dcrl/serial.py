@@ -14,6 +14,7 @@ was never stopped.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,12 +29,15 @@ from dcrl.checkpoint import load_checkpoint, snapshot_from_state, snapshot_state
 from dcrl.config import RunConfig
 from dcrl.data import CurriculumState, Episode
 from dcrl.envs import make_env
+from dcrl.goal_scatter import GoalRecorder
 from dcrl.runs import SERIAL_CHECKPOINT, EpochMetrics, RunFolder
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.learner import Learner
 from dcrl.services.learner.loop import TrainingLoop
 
 SERIAL_CHECKPOINT_FORMAT = 1
+
+log = logging.getLogger("dcrl.serial")
 
 
 class SerialTrainer:
@@ -55,6 +59,12 @@ class SerialTrainer:
         self.policy = Policy.from_snapshot(self.snapshot, task, self.config.ddpg)
         self.curriculum: CurriculumState = self.strategy.state()
         self.history: list[EpochMetrics] = []
+        # The goals of each epoch, drawn into the run folder at its evaluation (no generator: the run is untouched).
+        self.goal_recorder = GoalRecorder(
+            task.env_id,
+            self.config.curriculum.strategy.value,
+            exploration_goals=self.config.curriculum.exploration_goals,
+        )
         self._between_rounds = True
 
     @property
@@ -97,6 +107,7 @@ class SerialTrainer:
         for episode in episodes:
             self.loop.insert(episode, self.snapshot.version - episode.policy_version)
             self.strategy.observe_episode(episode)
+            self.goal_recorder.observe_episode(episode)
         self.curriculum = self.strategy.state()
         self.learner.use_curriculum(self.curriculum)
 
@@ -114,7 +125,12 @@ class SerialTrainer:
         test_success = self.loop.test(self.policy)
         self.strategy.observe_test_success(test_success, self.config.schedule.eval_episodes)
         self.curriculum = self.strategy.state()
-        return self.loop.close_epoch(self.curriculum.epsilon)
+        metrics = self.loop.close_epoch(self.curriculum.epsilon)
+        recorder = self.goal_recorder
+        view = recorder.close_epoch(self.curriculum, recorder.epoch_for(metrics.env_steps), metrics.env_steps)
+        if self.run_folder is not None:
+            self.run_folder.log_goal_view(view)
+        return metrics
 
     def step(self) -> EpochMetrics | None:
         """One round (collect, insert, train), then the epoch's evaluation when one is due; its metrics if so."""
@@ -137,8 +153,13 @@ class SerialTrainer:
         self,
         on_epoch: Callable[[EpochMetrics], None] | None = None,
         stop_early: Callable[[], bool] | None = None,
+        after_round: Callable[[EpochMetrics | None], None] | None = None,
     ) -> list[EpochMetrics]:
         """Train until the loop is `finished`, or until `stop_early()` says so between rounds; the epochs' metrics.
+
+        `on_epoch(metrics)` is called after each round that closed an epoch, then `after_round(metrics or None)`
+        after every round (the progress rows between epochs); both only read the trainer, so what they show never
+        changes what the run computes. Each epoch and the end are logged at INFO on `dcrl.serial`.
 
         A run folder gets a resume checkpoint after every epoch and when the loop ends, however it ends between
         rounds (budget, target, `stop_early`), so `dcrl train --resume` continues from exactly there.
@@ -146,10 +167,21 @@ class SerialTrainer:
         try:
             while not self.loop.finished:
                 if stop_early is not None and stop_early():
+                    log.info("stopped early at %d env steps", self.env_steps)
                     break
                 metrics = self.step()
-                if metrics is not None and on_epoch is not None:
-                    on_epoch(metrics)
+                if metrics is not None:
+                    log.info(
+                        "epoch at %d env steps: test success %.2f, train success %.2f, epsilon %.3f, %d updates",
+                        metrics.env_steps, metrics.test_success, metrics.train_success, metrics.epsilon,
+                        metrics.updates,
+                    )  # fmt: skip
+                    if on_epoch is not None:
+                        on_epoch(metrics)
+                if after_round is not None:
+                    after_round(metrics)
+            else:
+                log.info("finished at %d env steps: %s", self.env_steps, self.loop.finish_reason())
         finally:
             # Also on an exception between rounds; a round cut in the middle (a second Ctrl-C) is not saved, so
             # the checkpoint on disk stays the last consistent one.
@@ -175,6 +207,7 @@ class SerialTrainer:
             "reset_seeds": list(self.reset_seeds),
             "env_rngs": [env.unwrapped.np_random.bit_generator.state for env in self.envs],  # type: ignore[attr-defined]
             "history": [metrics.as_row() for metrics in self.history],
+            "goal_recorder": self.goal_recorder.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -196,6 +229,8 @@ class SerialTrainer:
         for env, rng_state in zip(self.envs, state["env_rngs"], strict=True):
             env.unwrapped.np_random.bit_generator.state = rng_state  # type: ignore[attr-defined]
         self.history = [EpochMetrics.from_row(row) for row in state["history"]]
+        if "goal_recorder" in state:  # checkpoints written before goal views have none: the open epoch starts empty
+            self.goal_recorder.load_state_dict(state["goal_recorder"])
         # The curriculum state is a pure function of the strategy's, and both it and the policy were current
         # when the checkpoint was taken.
         self.curriculum = self.strategy.state()

@@ -28,11 +28,15 @@ EXAMPLE = """\
 import dcrl
 from dcrl.play import play
 
-config = dcrl.RunConfig.from_preset("single-worker", {
-    "env_id": "FetchReach-v4", "run_dir": "runs/reach-api",
-    "schedule": {"total_env_steps": 6000, "eval_every_env_steps": 2000},
-})
-result = dcrl.train(config)                  # serial; serial=False runs the services over loopback
+config = dcrl.RunConfig.from_preset(
+    "single-worker",
+    {
+        "env_id": "FetchReach-v4",
+        "run_dir": "runs/reach-api",
+        "schedule": {"total_env_steps": 6000, "eval_every_env_steps": 2000},
+    },
+)
+result = dcrl.train(config)  # serial; serial=False runs the services over loopback
 print([(epoch.env_steps, epoch.test_success) for epoch in result.epochs])
 run_config, policy = dcrl.load_policy(result.run_dir)
 successes = play(run_config, policy, episodes=10, seed=run_config.seed)
@@ -77,8 +81,7 @@ def test_the_readme_example_runs_as_written(tmp_path, monkeypatch, capsys):
 
 def test_the_readme_shows_the_example_that_is_tested():
     text = README.read_text()
-    if README_MARKER not in text:
-        pytest.skip("README.md has no Python API example yet")
+    assert README_MARKER in text, "README.md lost the marker above its Python API example"
     block = text.split(README_MARKER, 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
     assert block == EXAMPLE
 

@@ -354,13 +354,24 @@ def test_a_window_closes_once_it_holds_every_updates_with_their_weighted_means()
     assert big is not None and (big.first_update, big.last_update) == (148, 248)
 
 
-def test_a_resumed_run_folder_purges_the_update_windows_after_its_checkpoint(tmp_path):
+def test_a_resumed_run_folder_purges_the_update_windows_after_its_checkpoint(tmp_path, monkeypatch):
     config = RunConfig(env_id="FetchReach-v4", run_dir=str(tmp_path))
     windows = [UpdateWindow(a, a + 40, 1.0, 0.5, -1.0, 10.0) for a in (0, 40, 80)]
     folder = RunFolder(tmp_path, config)
     for window in windows:
         folder.log_update_window(window)
     folder.close()
+    # TensorBoard reads a folder's event files in the order of their names, which start with the second they were
+    # opened: a resumed run is a later process, so its file sorts after the stopped run's. Within one test both
+    # open in the same second and the names would sort by a per-process counter (".10" before ".9"), so the
+    # resumed writer is made to open one minute later.
+    import time as real_time
+    import types
+
+    from tensorboard.summary.writer import event_file_writer
+
+    later = types.SimpleNamespace(time=lambda: real_time.time() + 60)
+    monkeypatch.setattr(event_file_writer, "time", later)
     # The checkpoint was taken at 40 updates (and 2000 env steps): the window ending at 120 is the stopped run's.
     folder = RunFolder.resume(tmp_path, config, env_steps=2000)
     folder.log_update_window(UpdateWindow(40, 80, 2.0, 0.5, -1.0, 10.0))

@@ -200,7 +200,7 @@ def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resum
     process.send_signal(signal.SIGTERM)
     process.wait(timeout=180)
     output = log.read_text()
-    assert process.returncode == 0, output
+    assert process.returncode == 130, output  # stopped, not finished: a queue tells the two apart by it
     assert "SIGTERM" in output and f"dcrl train --serial --resume {run}" in output
     state = load_checkpoint(run / "checkpoints" / "resume.pt")
     rows = read_metrics(run)

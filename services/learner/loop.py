@@ -50,8 +50,6 @@ class TrainingLoop:
         self.next_checkpoint = self.config.schedule.checkpoint_every_env_steps
         self.tally = EpochTally()
         self.update_window = UpdateWindowTally(0, self.config.schedule.broadcast_every_updates)
-        self.episode_observers: list[Callable[[Episode], None]] = []
-        """Called with every inserted episode, after the loop took it in (the serial trainer's goal recorder)."""
         self.seconds_before = 0.0  # wall time of the run before this process resumed it
         self._started = time.perf_counter()
         self._saved_at: tuple[int, int, int] | None = None
@@ -82,8 +80,6 @@ class TrainingLoop:
         self.tally.add_episode(episode.success, episode.exploration, policy_lag)
         self.env_steps += episode.length
         self.episodes += 1
-        for observe in self.episode_observers:
-            observe(episode)
 
     @property
     def updates_owed(self) -> int:
