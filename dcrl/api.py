@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import os
 import signal
 import sys
@@ -97,8 +98,8 @@ def train(
     """
     from dcrl.runs import default_run_dir
 
-    if progress_interval < 0:
-        raise ConfigError(f"progress interval = {progress_interval}; allowed: a number of seconds >= 0")
+    if not (math.isfinite(progress_interval) and progress_interval >= 0):
+        raise ConfigError(f"progress interval = {progress_interval}; allowed: a finite number of seconds >= 0")
     if resume:
         if config.run_dir is None:
             raise ConfigError("resume: config.run_dir is unset; allowed: the folder of the run to continue")

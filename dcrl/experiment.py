@@ -680,12 +680,21 @@ def train_command(decision: Decision, folder: Path, config: RunConfig, serial: b
     return [*train, "--config", str(config_file), *(["--overwrite"] if decision.action is Action.RESTART else [])]
 
 
-def outcome_of(exit_code: int, finished: bool) -> str:
+def _ignore_time_limit_warning() -> None:
+    """In a run's process before it execs: ignore SIGUSR2, which an ignored signal stays across exec (the services
+    the run starts inherit it too). Slurm sends it, as submitit asks, to every process of a job near its time limit;
+    submitit's handler in the job process then stops the run with SIGTERM (`RunJob.checkpoint`), which writes its
+    checkpoint. SIGUSR2's default action would kill the run first, checkpoint unwritten."""
+    signal.signal(signal.SIGUSR2, signal.SIG_IGN)
+
+
+def outcome_of(exit_code: int, finished: bool, stopping: bool = False) -> str:
     """finished (the folder says so, whatever the exit), interrupted (stopped by a signal, with or without its
-    handler: 0 or 130 from dcrl train, 143, -SIGTERM, -SIGINT), or failed."""
+    handler: 0 or 130 from dcrl train, 143, -SIGTERM, -SIGINT; or any exit while the queue stops its runs, the
+    SIGKILL of a third Ctrl-C included), or failed."""
     if finished:
         return "finished"
-    if exit_code in (0, 130, 143, -signal.SIGINT, -signal.SIGTERM):
+    if stopping or exit_code in (0, 130, 143, -signal.SIGINT, -signal.SIGTERM):
         return "interrupted"
     return "failed"
 
@@ -704,11 +713,18 @@ class RunLock:
         """Take the lock, or False when another process holds it."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            return False
+        # A `status` beside the queue probes the lock with a shared one for microseconds: try for a moment before
+        # deciding that another process runs this run (which holds it for hours).
+        deadline = time.monotonic() + 0.2
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    os.close(fd)
+                    return False
+                time.sleep(0.01)
         self.fd = fd
         self.describe(None)
         return True
@@ -861,6 +877,7 @@ class Attempt:
                 stderr=subprocess.STDOUT,
                 pass_fds=(self.lock.fd,),
                 start_new_session=True,
+                preexec_fn=_ignore_time_limit_warning,
             )
         self.lock.describe(self.process.pid)
         record = StateFile(Path(ticket.out) / STATE_FILE).read().get(ticket.name, {})
@@ -878,12 +895,13 @@ class Attempt:
         )
         return self.process
 
-    def end(self, exit_code: int) -> str:
-        """Record the attempt's outcome (from the folder and the exit code) and release the lock; the outcome."""
+    def end(self, exit_code: int, stopping: bool = False) -> str:
+        """Record the attempt's outcome (from the folder and the exit code; `stopping`: the queue stopped it) and
+        release the lock; the outcome."""
         ticket = self.ticket
         try:
             finished = is_finished(read_progress(Path(ticket.folder)), ticket.run_config)
-            outcome = outcome_of(exit_code, finished)
+            outcome = outcome_of(exit_code, finished, stopping)
             StateFile(Path(ticket.out) / STATE_FILE).update(
                 ticket.name,
                 outcome=outcome,
@@ -1139,7 +1157,7 @@ def run_queue(
                     continue
                 running.remove(launched)
                 if launched.attempt is not None:
-                    outcome = launched.attempt.end(code)
+                    outcome = launched.attempt.end(code, stopping)
                 else:
                     outcome = _job_outcome(grid, launched.run, code, stopping)
                 outcomes[launched.run.name] = outcome
@@ -1584,14 +1602,9 @@ def draw_wall_time(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[list[Pa
 
 def draw_goals(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[list[Path], list[str]]:
     """Fig. 6: the goals of each strategy's run of one task and seed at some epochs, by dcrl.goal_scatter."""
-    import importlib
-    import importlib.util
-
-    if importlib.util.find_spec("dcrl.goal_scatter") is None:
-        raise FigureError("kind goals: not drawn by this command yet (dcrl.goal_scatter is missing)")
+    from dcrl import goal_scatter
     from dcrl.plots import save_figure
 
-    goal_scatter = importlib.import_module("dcrl.goal_scatter")
     run_dirs = {}
     notes = []
     for run in grid.runs:

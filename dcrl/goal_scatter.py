@@ -4,9 +4,10 @@ A `GoalView` is one epoch: the achieved (hindsight) goals of a sample of its tra
 the table's surface, an object knocked off the table, apart in orange), the task's desired goals with their region
 (purple), the exploration goals the strategy published at the epoch's end (red) and the table and walls (gray).
 
-- `GoalRecorder` (pure: no I/O, no random generator) takes every training episode and, at each evaluation, closes
-  the epoch into a `GoalView` with the strategy's published state. The serial trainer closes it after its test, the
-  curriculum service on every test result it receives.
+- `GoalRecorder` (no file I/O, no random generator of the run's) takes every training episode and, at each
+  evaluation, closes the epoch into a `GoalView` with the strategy's published state; the table and walls it reads
+  once from the task's scene (`dcrl.envs.geometry`, one env built, unless given). The serial trainer closes it
+  after its test, the curriculum service on every test result it receives.
 - `save_goal_view` / `load_goal_views`: `<run_dir>/goals/epoch_<NNNN>.npz`, numpy arrays and scalars only (loadable
   with allow_pickle=False).
 - `draw_goal_view` draws one view on a matplotlib axis, `draw_goal_figure` a grid of runs x epochs (Fig. 6), and
@@ -421,6 +422,13 @@ def _legend_handles() -> list[Any]:
         Patch(facecolor=COLORS["desired"], alpha=0.3, label="desired goals"),
         Patch(facecolor="none", edgecolor=COLORS["scene"], label="table (walls filled)"),
     ]
+
+
+def load_renderer() -> None:
+    """Import what `render_goal_view` draws with (seconds on a busy machine), for a service to do at start-up rather
+    than at its first evaluation, while episodes keep arriving."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401
+    from matplotlib.figure import Figure  # noqa: F401
 
 
 def render_goal_view(view: GoalView, size_inches: float = 4.8, dpi: int = 100) -> np.ndarray:

@@ -244,7 +244,6 @@ def _run_local(config: RunConfig, path: Path, progress_interval: float, resume: 
     )
     session = SessionConfig(loopback_port=local.port)
     code = 0
-    local.start(resume)
 
     # Ctrl-C and SIGTERM only set a flag that the loop reads: an exception raised at an arbitrary point could land
     # inside a queue's lock or the Zenoh session's close and hang the launcher. A second signal stops at once.
@@ -255,8 +254,11 @@ def _run_local(config: RunConfig, path: Path, progress_interval: float, resume: 
             raise KeyboardInterrupt
         interrupted.set()
 
-    previous_handlers = {signum: signal.signal(signum, request_stop) for signum in (signal.SIGINT, signal.SIGTERM)}
+    # Python lets only the main thread set signal handlers; elsewhere (dcrl.train from a thread) the caller's stay.
+    signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
+    previous_handlers = {signum: signal.signal(signum, request_stop) for signum in signals}
     try:
+        local.start(resume)  # inside the try: whatever happens from here on, `finally` stops every service
         with ServiceRuntime("launcher", "0", Keys(local.run), session) as runtime:
             statuses = Inbox("launcher status", capacity=1024)
             runtime.subscribe(runtime.keys.all_status, statuses.callback)

@@ -30,6 +30,7 @@ from dcrl.experiment import (
     StateFile,
     Ticket,
     WallTime,
+    _ignore_time_limit_warning,
     begin_attempt,
     decide,
     is_finished,
@@ -44,6 +45,7 @@ from dcrl.experiment import (
     wall_time_table,
     wall_times,
 )
+from dcrl.goal_scatter import GoalView, save_goal_view
 from dcrl.plots import labelled_curves, make_run
 from dcrl.runs import METRIC_COLUMNS, read_metrics
 
@@ -651,36 +653,31 @@ def test_a_curve_without_a_finished_epoch_is_left_out_and_listed(hand_made):
 GOALS = '\n[[figures]]\nname = "g"\nkind = "goals"\ntask = "FetchReach-v4"\nepochs = [1, 3]\nlabels = { her = "HER" }\n'
 
 
-def test_goals_figures_wait_for_their_drawing_module(hand_made, monkeypatch):
-    hand_made.write_text(hand_made.read_text() + GOALS)
-    monkeypatch.setitem(sys.modules, "dcrl.goal_scatter", None)  # importlib finds no such module
-    result = invoke("figures", hand_made)
-    assert result.exit_code == 1
-    assert "g: kind goals: not drawn by this command yet" in result.output
+def goal_view(epoch: int) -> GoalView:
+    """A hand-made epoch of goals on a table 1 x 1.4 m wide (FetchReach's numbers are not needed to draw it)."""
+    rng = np.random.default_rng(epoch)
+    goals = (np.array([1.3, 0.75, 0.45]) + 0.1 * rng.normal(size=(20, 3))).astype(np.float32)
+    return GoalView(
+        epoch=epoch, env_steps=100 * epoch, strategy="her", env_id="FetchReach-v4", achieved_goals=goals,
+        below_table_goals=np.zeros((0, 3), np.float32), desired_goals=goals[:5], exploration_goals=goals[5:8],
+        table=(1.05, 1.55, 0.4, 1.1), table_height=0.4, desired_region=(1.15, 1.45, 0.6, 0.9), episodes=2,
+    )  # fmt: skip
 
 
-def test_goals_figures_are_drawn_by_the_goal_scatter_module_with_each_strategys_run(hand_made, monkeypatch):
-    import importlib.machinery
-    import types
-
-    from matplotlib.figure import Figure
-
-    calls = []
-
-    def draw_goal_figure(run_dirs, epochs):
-        calls.append((run_dirs, epochs))
-        return Figure()
-
-    module = types.ModuleType("dcrl.goal_scatter")
-    module.__spec__ = importlib.machinery.ModuleSpec("dcrl.goal_scatter", None)
-    module.draw_goal_figure = draw_goal_figure  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "dcrl.goal_scatter", module)
-    hand_made.write_text(hand_made.read_text() + GOALS)
-    result = invoke("figures", hand_made)
-    assert result.exit_code == 0, result.output
+def test_goals_figures_draw_the_saved_views_of_each_strategys_run(hand_made):
     out = hand_made.parent / "out"
-    assert calls == [({"HER": out / "FetchReach-v4-her-s0"}, [1, 3])]  # the grid's first seed, by default
-    assert (out / "figures" / "g.png").is_file() and (out / "figures" / "g.pdf").is_file()
+    for epoch in (1, 2, 3):
+        save_goal_view(goal_view(epoch), out / "FetchReach-v4-her-s0")
+    hand_made.write_text(hand_made.read_text() + GOALS)
+    result = invoke("figures", hand_made, "--figure", "g")
+    assert result.exit_code == 0, result.output
+    for suffix in (".png", ".pdf"):
+        assert (out / "figures" / f"g{suffix}").stat().st_size > 1000
+    # A chosen epoch the run has no view of is refused, naming the run and the epochs it has.
+    hand_made.write_text(hand_made.read_text().replace("epochs = [1, 3]", "epochs = [1, 4]"))
+    result = invoke("figures", hand_made, "--figure", "g")
+    assert result.exit_code != 0
+    assert "FetchReach-v4-her-s0" in result.output and "4" in result.output, result.output
 
 
 # --- the submitit executor, and a finished grid to follow and draw --------------------------------------------------
@@ -882,3 +879,17 @@ def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued
     record = StateFile(grid.state_file).read()[run.name]
     assert (record["outcome"], record["exit_code"], record["attempts"]) == ("interrupted", 130, 1)
     assert lock_holder(lock_path(grid.out, run.name)) is None
+
+
+def test_any_exit_while_the_queue_stops_its_runs_is_an_interruption_not_a_failure():
+    assert outcome_of(-signal.SIGKILL, finished=False) == "failed"
+    assert outcome_of(-signal.SIGKILL, finished=False, stopping=True) == "interrupted"  # a third Ctrl-C
+    assert outcome_of(1, finished=True, stopping=True) == "finished"
+
+
+def test_a_run_ignores_slurms_time_limit_warning_so_submitit_can_stop_it_with_its_checkpoint():
+    import subprocess
+
+    probe = "import signal, sys; sys.exit(0 if signal.getsignal(signal.SIGUSR2) == signal.SIG_IGN else 3)"
+    assert subprocess.run([sys.executable, "-c", probe]).returncode == 3  # by default it would kill the run
+    assert subprocess.run([sys.executable, "-c", probe], preexec_fn=_ignore_time_limit_warning).returncode == 0

@@ -27,7 +27,7 @@ from dcrl.data import (
     MatchedTasks,
     TestResult,
 )
-from dcrl.goal_scatter import GoalRecorder, write_goal_view
+from dcrl.goal_scatter import GoalRecorder, load_renderer, write_goal_view
 from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_policy, decode_test_result, encode_curriculum
 from dcrl.runs import CURRICULUM_CHECKPOINT
 from dcrl.services.runtime import Inbox, KeyedInbox, ServiceRuntime
@@ -206,12 +206,15 @@ def run_curriculum(
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
     service = CurriculumService(config, runtime, checkpoint=checkpoint, run_dir=run_dir)
     try:
-        if run_dir is not None:
-            # The scene's geometry (one env built) now, not in the middle of the run at the first test result.
-            service.goal_recorder.prepare()
         if resume:
             service.resume()
             log.info("resumed after %d episodes", service.episodes_seen)
+        if run_dir is not None:
+            # What the first goal view needs, now rather than at the first test result, while episodes arrive: the
+            # scene's geometry (one env built), matplotlib and TensorBoard's writer (seconds each to import).
+            service.goal_recorder.prepare()
+            load_renderer()
+            service.goal_writer()
         service.declare()
         while not runtime.should_stop():
             service.step(wait=0.05)
