@@ -561,29 +561,23 @@ class FolderProgress:
 
 def read_progress(folder: Path) -> FolderProgress:
     """The folder's state from its files alone (a missing folder is an empty one)."""
-    import csv
+    from dcrl.runs import LEARNER_CHECKPOINT, SERIAL_CHECKPOINT, read_metrics
 
-    from dcrl.runs import LEARNER_CHECKPOINT, SERIAL_CHECKPOINT
-
-    rows: list[dict[str, str]] = []
     metrics = folder / "metrics.csv"
-    if metrics.is_file():
-        with metrics.open(newline="") as handle:
-            # A row cut by a crash mid-write has empty cells: it is no epoch.
-            rows = [row for row in csv.DictReader(handle) if row.get("env_steps") and row.get("test_success")]
+    rows = read_metrics(folder)  # whole epochs only: a row cut by a crash mid-write is none
     config = None
     if (folder / "config.json").is_file():
         try:
             config = json.loads((folder / "config.json").read_text())
         except json.JSONDecodeError:
             config = None
-    successes = [float(row["test_success"]) for row in rows]
+    successes = [row["test_success"] for row in rows]
     return FolderProgress(
         epochs=len(rows),
-        env_steps=int(float(rows[-1]["env_steps"])) if rows else 0,
+        env_steps=int(rows[-1]["env_steps"]) if rows else 0,
         last_success=successes[-1] if rows else None,
         best_success=max(successes) if rows else None,
-        wall_seconds=float(rows[-1].get("wall_seconds") or 0.0) if rows else 0.0,
+        wall_seconds=rows[-1]["wall_seconds"] if rows else 0.0,
         config=config,
         serial_checkpoint=(folder / "checkpoints" / SERIAL_CHECKPOINT).is_file(),
         learner_checkpoint=(folder / "checkpoints" / LEARNER_CHECKPOINT).is_file(),

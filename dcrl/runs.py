@@ -337,10 +337,12 @@ def check_new_run_folder(path: Path, overwrite: bool) -> None:
 
 
 def _read_rows(path: Path) -> list[dict[str, str]]:
+    """metrics.csv of a run folder as written (none when there is no file). A row with an empty or missing cell was
+    cut by a crash mid-write: it is no epoch, and is left out."""
     if not (path / "metrics.csv").is_file():
         return []
-    with (path / "metrics.csv").open() as handle:
-        return list(csv.DictReader(handle))
+    with (path / "metrics.csv").open(newline="") as handle:
+        return [row for row in csv.DictReader(handle) if all(value not in (None, "") for value in row.values())]
 
 
 def _clear_run(path: Path) -> None:
@@ -364,6 +366,5 @@ def load_run_config(path: Path) -> RunConfig:
 
 
 def read_metrics(path: Path) -> list[dict[str, float]]:
-    """metrics.csv of a run folder as rows of floats (for tests, benchmarks and plots)."""
-    with (path / "metrics.csv").open() as handle:
-        return [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
+    """metrics.csv of a run folder as rows of floats, its whole epochs only (none when there is no file)."""
+    return [{key: float(value) for key, value in row.items()} for row in _read_rows(path)]

@@ -223,3 +223,21 @@ def test_a_run_extended_past_its_budget_goes_back_onto_the_epoch_grid(tmp_path):
     longer = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, total_env_steps=1500))
     resume(longer)
     assert [r["env_steps"] for r in read_metrics(config.run_dir)] == [300, 600, 900, 1000, 1200, 1500]
+
+
+def test_a_metrics_row_cut_by_a_crash_mid_write_is_no_epoch_and_goes_on_resume(tmp_path):
+    from dcrl.runs import METRIC_COLUMNS, EpochMetrics
+
+    config = RunConfig(env_id="FetchReach-v4", run_dir=str(tmp_path))
+    folder = RunFolder(tmp_path, config, tensorboard=False)
+    for env_steps in (100, 200):
+        row = {**dict.fromkeys(METRIC_COLUMNS, 0.0), "env_steps": env_steps, "test_success": env_steps / 1000}
+        folder.log_epoch(EpochMetrics.from_row(row))
+    folder.close()
+    with (tmp_path / "metrics.csv").open("a") as handle:
+        handle.write("300,0.3")  # the crash: a row of two cells, no newline
+    assert [row["env_steps"] for row in read_metrics(tmp_path)] == [100, 200]
+    folder = RunFolder.resume(tmp_path, config, env_steps=300, tensorboard=False)
+    folder.close()
+    assert [row["env_steps"] for row in read_metrics(tmp_path)] == [100, 200]
+    assert read_metrics(tmp_path / "nowhere") == []
