@@ -20,6 +20,7 @@ stop: `resume.pt` of a serial run, `learner-resume.pt` and `curriculum-resume.pt
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import time
@@ -337,12 +338,15 @@ def check_new_run_folder(path: Path, overwrite: bool) -> None:
 
 
 def _read_rows(path: Path) -> list[dict[str, str]]:
-    """metrics.csv of a run folder as written (none when there is no file). A row with an empty or missing cell was
-    cut by a crash mid-write: it is no epoch, and is left out."""
+    """metrics.csv of a run folder as written (none when there is no file). Every row ends with a line break, so a
+    last line without one was cut by a crash mid-write: it is no epoch, and is left out. (An empty cell anywhere
+    else is a broken file, for the reader to refuse.)"""
     if not (path / "metrics.csv").is_file():
         return []
-    with (path / "metrics.csv").open(newline="") as handle:
-        return [row for row in csv.DictReader(handle) if all(value not in (None, "") for value in row.values())]
+    text = (path / "metrics.csv").read_text()
+    if not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+    return list(csv.DictReader(io.StringIO(text, newline="")))
 
 
 def _clear_run(path: Path) -> None:
