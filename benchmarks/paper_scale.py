@@ -1,13 +1,13 @@
-"""Long learning runs under a preset, resumable: test success against env steps and wall time, per strategy and seed.
+"""Long learning runs of an experiment grid: test success against env steps and wall time, per run.
 
-Each (strategy, seed) is one `dcrl train --serial` process with its own run folder under `--out`. A folder that
-already holds a checkpoint is resumed (`--resume`) instead of started again, so the same command, repeated, takes
-every run further: runs that stopped at the `--minutes` deadline (SIGTERM: each writes a checkpoint after its current
-round) continue where they stopped. At the end it prints, for every run, the env steps and wall time at which test
-success first reached each `--targets` value, and the curves' table.
+The runs themselves are `dcrl experiment run GRID` (a resumable queue: finished runs are skipped, stopped ones
+continue from their checkpoints). This script gives that queue a wall-time limit (`--minutes`: then SIGINT, and each
+run stops after its round with a checkpoint, so the same command, repeated, takes every run further) and then
+prints, for every run of the grid, the env steps and wall time at which test success first reached each `--targets`
+value, and the curves' table (every test of every run).
 
-    python benchmarks/paper_scale.py --env FetchPush-v4 --strategies her dcrl --seeds 0 --minutes 100 \\
-        --out /work/runs/paper-push
+    python benchmarks/paper_scale.py experiments/fetchpush-paper.toml --minutes 100
+    python benchmarks/paper_scale.py experiments/obstacle-paper.toml --summary-only
 """
 
 from __future__ import annotations
@@ -20,21 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from dcrl.experiment import load_grid
 from dcrl.runs import read_metrics
-
-
-def command_for(folder: Path, env: str, strategy: str, seed: int, args: argparse.Namespace) -> list[str]:
-    dcrl = [sys.executable, "-m", "dcrl", "train", "--serial"]
-    if (folder / "checkpoints" / "resume.pt").is_file():
-        return [*dcrl, "--resume", str(folder), "--steps", str(args.steps)]
-    settings = folder.parent / f"{folder.name}.toml"
-    settings.write_text(f"torch_threads = {args.threads}\n")
-    return [
-        *dcrl,
-        *("--preset", args.preset, "--config", str(settings), "--env", env, "--strategy", strategy),
-        *("--seed", str(seed), "--steps", str(args.steps), "--run-dir", str(folder)),
-        *("--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes)),
-    ]
 
 
 def first_reaching(rows: list[dict[str, float]], target: float) -> dict[str, float] | None:
@@ -42,15 +29,13 @@ def first_reaching(rows: list[dict[str, float]], target: float) -> dict[str, flo
 
 
 def summarize(folders: dict[str, Path], targets: list[float]) -> None:
-    header = f"{'run':<24} {'env steps':>10} {'wall min':>8} {'s/1k steps':>10} {'last':>5}  "
+    width = max(24, *(len(name) + 1 for name in folders))
+    header = f"{'run':<{width}} {'env steps':>10} {'wall min':>8} {'s/1k steps':>10} {'last':>5}  "
     print(header + "  ".join(f"to {t:.2f}" for t in targets))
-    for name, folder in folders.items():
-        if not (folder / "metrics.csv").is_file():
-            print(f"{name:<24} (no metrics yet)")
-            continue
-        rows = read_metrics(folder)
+    curves = {name: read_metrics(folder) for name, folder in folders.items()}
+    for name, rows in curves.items():
         if not rows:
-            print(f"{name:<24} (no epoch finished yet)")
+            print(f"{name:<{width}} (no epoch finished yet)")
             continue
         last = rows[-1]
         reached = []
@@ -60,66 +45,47 @@ def summarize(folders: dict[str, Path], targets: list[float]) -> None:
         minutes = last["wall_seconds"] / 60
         per_thousand = 1000 * last["wall_seconds"] / last["env_steps"]
         cells = f"{int(last['env_steps']):>10,d} {minutes:>8.1f} {per_thousand:>10.2f} {last['test_success']:>5.2f}  "
-        print(f"{name:<24} {cells}" + "  ".join(reached))
+        print(f"{name:<{width}} {cells}" + "  ".join(reached))
     print()
-    steps = sorted(
-        {int(row["env_steps"]) for f in folders.values() if (f / "metrics.csv").is_file() for row in read_metrics(f)}
-    )
+    success = {name: {int(row["env_steps"]): row["test_success"] for row in rows} for name, rows in curves.items()}
+    steps = sorted({step for by_step in success.values() for step in by_step})
     print(f"{'env steps':>10}  " + "  ".join(f"{name:>16}" for name in folders))
     for step in steps:
-        cells = []
-        for folder in folders.values():
-            rows = (
-                [r for r in read_metrics(folder) if int(r["env_steps"]) == step]
-                if (folder / "metrics.csv").is_file()
-                else []
-            )
-            cells.append(f"{rows[0]['test_success']:.2f}" if rows else "")
+        cells = [f"{by_step[step]:.2f}" if step in by_step else "" for by_step in success.values()]
         print(f"{step:>10,d}  " + "  ".join(f"{cell:>16}" for cell in cells))
+
+
+def run_queue(grid_file: Path, minutes: float) -> int:
+    """`dcrl experiment run GRID` until it ends or `minutes` pass (then SIGINT: every run stops with a checkpoint)."""
+    queue = subprocess.Popen([sys.executable, "-m", "dcrl", "experiment", "run", str(grid_file)])
+    deadline = time.monotonic() + minutes * 60
+    # SIGTERM to this script (a `kill`, a job scheduler) stops the queue as the deadline does.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
+    try:
+        while queue.poll() is None and time.monotonic() < deadline:
+            time.sleep(2.0)
+    finally:
+        if queue.poll() is None:
+            queue.send_signal(signal.SIGINT)  # the queue stops each run once, cleanly, and exits 130
+        queue.wait()
+    print(f"load average at the end: {os.getloadavg()}")
+    return queue.returncode
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="FetchPush-v4")
-    parser.add_argument("--strategies", nargs="+", default=["her", "dcrl"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--preset", default="paper")
-    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("grid", type=Path, help="Experiment grid (experiments/*.toml).")
     parser.add_argument("--minutes", type=float, default=60.0, help="Wall-time limit of this invocation.")
-    parser.add_argument("--eval-every", type=int, default=20_000)
-    parser.add_argument("--eval-episodes", type=int, default=40)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (of a new run).")
     parser.add_argument("--targets", nargs="+", type=float, default=[0.5, 0.9])
     parser.add_argument("--summary-only", action="store_true", help="Print the table of what the folders hold.")
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/paper_scale"))
     args = parser.parse_args()
 
-    tag = args.env.replace("/", "_")
-    folders = {f"{s}/s{seed}": args.out / f"{tag}-{s}-s{seed}" for s in args.strategies for seed in args.seeds}
+    grid = load_grid(args.grid)
     if not args.summary_only:
-        args.out.mkdir(parents=True, exist_ok=True)
-        processes = {}
-        for name, folder in folders.items():
-            strategy, seed = name.split("/s")
-            command = command_for(folder, args.env, strategy, int(seed), args)
-            print(" ".join(command), flush=True)
-            log = (args.out / f"{folder.name}.log").open("a")
-            processes[name] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + args.minutes * 60
-        # SIGTERM to this driver (a `kill`, a job scheduler) stops the runs as the deadline does, with their
-        # checkpoints; without the handler Python would exit at once and leave the runs going on their own.
-        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
-        try:
-            while any(p.poll() is None for p in processes.values()) and time.monotonic() < deadline:
-                time.sleep(2.0)
-        finally:
-            for process in processes.values():
-                if process.poll() is None:
-                    process.send_signal(signal.SIGTERM)  # each stops after its round with a checkpoint
-            for process in processes.values():
-                process.wait()
-        print(f"load average at the end: {os.getloadavg()}")
-    summarize(folders, args.targets)
+        code = run_queue(args.grid, args.minutes)
+        if code not in (0, 130):
+            print(f"dcrl experiment run exited {code}: see {grid.out / 'logs'}", file=sys.stderr)
+    summarize({run.name: run.folder for run in grid.runs}, args.targets)
 
 
 if __name__ == "__main__":
