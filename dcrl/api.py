@@ -46,7 +46,16 @@ LAUNCHER_LOG = "launcher.log"
 
 RESUME_MAY_CHANGE = ("schedule.total_env_steps", "device")
 """What a resumed run may change in its own config.json: a further step budget, and the learner's device
-(checkpoints hold host tensors, so a run started on a GPU continues on a CPU)."""
+(checkpoints hold host tensors, so a run started on a GPU continues on a CPU). `dcrl train --resume` takes the flags
+of these settings only."""
+
+RESUME_MAY_DIFFER = (*RESUME_MAY_CHANGE, "run_dir")
+"""The settings in which the config given to a resume may differ from the run's config.json
+(`dcrl.runs.config_differences`): what it may change, and run_dir, where the folder is now (a folder moved or named
+by another path holds the same run). Everything else is the run's own: a resume continues the run that config.json
+describes, so that a serial run resumed computes what one never stopped would have. `dcrl experiment` lets its
+folders differ in torch_threads too (`dcrl.experiment.GRID_MAY_DIFFER`): it asks whether a folder holds the grid's
+run, not which config continues it, and its resumes keep the folder's threads."""
 
 
 @dataclass(frozen=True)
@@ -118,31 +127,20 @@ def train(
 
 
 def checked_resume_config(config: RunConfig, run_dir: Path) -> RunConfig:
-    """`config`, resolved, if it is the config.json of the run in `run_dir` but for `RESUME_MAY_CHANGE`; else a
-    ConfigError naming each setting that differs."""
-    from dcrl.config import RunConfig
-    from dcrl.runs import load_run_config
-    from dcrl.settings import declared_settings
+    """`config`, resolved, if it is the config.json of the run in `run_dir` but for `RESUME_MAY_DIFFER`; else a
+    ConfigError naming each setting that differs, with both values."""
+    from dcrl.runs import config_differences, load_run_config
 
-    saved = load_run_config(run_dir).to_dict()
-    given = config.resolved().to_dict()
-
-    def value(data: dict, section: str, key: str) -> object:
-        return data.get(section, {}).get(key) if section else data.get(key)
-
-    differ = [
-        f"{entry.name} ({value(saved, entry.section, entry.key)!r} there, {value(given, entry.section, entry.key)!r} "
-        "here)"
-        for entry in declared_settings(RunConfig)
-        if entry.name not in (*RESUME_MAY_CHANGE, "run_dir")
-        and value(saved, entry.section, entry.key) != value(given, entry.section, entry.key)
-    ]
-    if differ:
+    saved = load_run_config(run_dir)
+    resolved = config.resolved()
+    differences = config_differences(saved, resolved, RESUME_MAY_DIFFER)
+    if differences:
         raise ConfigError(
             f"resume continues the run in {run_dir} with its own config.json (dcrl.runs.load_run_config); it may "
-            f"change only {', '.join(RESUME_MAY_CHANGE)}, not: {'; '.join(differ)}"
+            f"change only {', '.join(RESUME_MAY_CHANGE)}, not: "
+            + "; ".join(difference.as_resume_note() for difference in differences)
         )
-    return dataclasses.replace(config.resolved(), run_dir=run_dir)
+    return dataclasses.replace(resolved, run_dir=run_dir)
 
 
 @contextlib.contextmanager

@@ -56,6 +56,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from dcrl.api import RESUME_MAY_DIFFER
 from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
 from dcrl.presets import DEFAULT_PRESET, merge_settings
@@ -541,6 +542,33 @@ class Action(enum.StrEnum):
     RESTART = "restart"  # a partial run without checkpoint: started again with --overwrite
 
 
+class Outcome(enum.StrEnum):
+    """What the state file says of a run's last attempt (its values are the file's words).
+
+    Not the state `status` shows (`RunState`): that one reads the folder and the run's lock first, and takes the
+    outcome only for what they cannot say (a failure, a job submitted but not started).
+    """
+
+    SUBMITTED = "submitted"  # a job to run it is submitted and has not started it yet
+    RUNNING = "running"  # its process was started
+    FINISHED = "finished"  # its folder says so
+    INTERRUPTED = "interrupted"  # stopped by a signal, with its checkpoint
+    FAILED = "failed"  # exited otherwise, or its folder was refused before it started
+
+    @property
+    def ended(self) -> bool:
+        """Whether the attempt is over (finished, interrupted or failed)."""
+        return self in (Outcome.FINISHED, Outcome.INTERRUPTED, Outcome.FAILED)
+
+
+class Executor(enum.StrEnum):
+    """Where the runs of `dcrl experiment run` go (its --executor)."""
+
+    LOCAL = "local"  # this module's queue, N runs at a time
+    SUBMITIT_LOCAL = "submitit-local"  # submitit jobs on this machine, N at a time
+    SLURM = "slurm"  # one Slurm array through submitit
+
+
 @dataclass(frozen=True)
 class FolderProgress:
     """What a run folder holds: its epochs so far, its config.json and whether it has a resume checkpoint."""
@@ -603,47 +631,38 @@ class Decision:
     reason: str
 
 
-# Settings a run may change on resume, or that say nothing about how it learns: a folder made with other values of
-# these still holds the grid's run. The budget moves with the grid (--steps on resume), the device may change on
-# resume, and threads and run_dir are where and how fast, not what.
-MAY_DIFFER = ("run_dir", "torch_threads", "device", "schedule.total_env_steps")
+GRID_MAY_DIFFER = (*RESUME_MAY_DIFFER, "torch_threads")
+"""The settings in which a folder's config.json may differ from the grid's config of its run and still hold that run
+(`dcrl.runs.config_differences`): what a resume may change or find elsewhere (`dcrl.api.RESUME_MAY_DIFFER`: the
+budget moves with the grid, the device may change, the folder may have moved), and unlike a resume, torch_threads.
+The queue gives a new run threads by how many runs share the machine (`threads_per_run`), so the folder of a run
+started 4 at a time holds other threads than a queue run 2 at a time, or the grid's automatic ones, would give it;
+threads say how fast a run goes, not what it learns, and the queue's resume (`train_command`) keeps the folder's."""
 
 
-def setting_differences(folder_config: Mapping[str, Any], config: RunConfig) -> list[str]:
-    """The settings in which a folder's config.json differs from the grid's config of the run, as `key = there / here`.
+def differences_from_grid(folder_config: Mapping[str, Any], config: RunConfig) -> list[str]:
+    """How a folder's config.json differs from the grid's config of its run, outside `GRID_MAY_DIFFER`: a note per
+    setting, `key = there / in the grid`, by name.
 
     The folder's config went through `RunConfig.resolved`, so the grid's is compared with the task's alpha filled
     in; a config.json written before a setting existed is read with its default.
     """
+    from dcrl.runs import config_differences
+
     try:
-        there = _flat(RunConfig.from_dict(dict(folder_config)).to_dict())
+        saved = RunConfig.from_dict(dict(folder_config))
     except ConfigError as error:
         return [f"its config.json is not a run's ({error})"]
-    resolved = dataclasses.replace(config, curriculum=dataclasses.replace(config.curriculum, alpha=config.alpha))
-    here = _flat(resolved.to_dict())
-    return [
-        f"{key} = {json.dumps(there.get(key))} there, {json.dumps(here.get(key))} in the grid"
-        for key in sorted(set(there) | set(here))
-        if key not in MAY_DIFFER and there.get(key) != here.get(key)
-    ]
-
-
-def _flat(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    flat: dict[str, Any] = {}
-    for key, value in data.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping):
-            flat.update(_flat(value, f"{name}."))
-        else:
-            flat[name] = value
-    return flat
+    wanted = dataclasses.replace(config, curriculum=dataclasses.replace(config.curriculum, alpha=config.alpha))
+    differences = config_differences(saved, wanted, GRID_MAY_DIFFER)
+    return [difference.as_grid_note() for difference in sorted(differences, key=lambda d: d.name)]
 
 
 def decide(progress: FolderProgress, config: RunConfig, serial: bool, folder: Path) -> Decision:
     """Skip, resume, start or restart the run in `folder` (what `progress` read there); ConfigError when the folder
     holds something the grid must not touch: a run with other settings, or a run of the other mode."""
     if progress.config is not None:
-        differences = setting_differences(progress.config, config)
+        differences = differences_from_grid(progress.config, config)
         if differences:
             raise ConfigError(
                 f"{folder} holds a run with other settings than the grid gives it ({'; '.join(differences)}): "
@@ -682,15 +701,15 @@ def _ignore_time_limit_warning() -> None:
     signal.signal(signal.SIGUSR2, signal.SIG_IGN)
 
 
-def outcome_of(exit_code: int, finished: bool, stopping: bool = False) -> str:
+def outcome_of(exit_code: int, finished: bool, stopping: bool = False) -> Outcome:
     """finished (the folder says so, whatever the exit), interrupted (stopped by a signal, with or without its
     handler: 0 or 130 from dcrl train, 143, -SIGTERM, -SIGINT; or any exit while the queue stops its runs, the
     SIGKILL of a third Ctrl-C included), or failed."""
     if finished:
-        return "finished"
+        return Outcome.FINISHED
     if stopping or exit_code in (0, 130, 143, -signal.SIGINT, -signal.SIGTERM):
-        return "interrupted"
-    return "failed"
+        return Outcome.INTERRUPTED
+    return Outcome.FAILED
 
 
 # --- locks and the state file ---------------------------------------------------------------------------------------
@@ -761,23 +780,180 @@ def lock_path(out: Path, name: str) -> Path:
     return out / "locks" / f"{name}.lock"
 
 
+STAMP = "%Y-%m-%d %H:%M:%S"
+"""How the state file and the runs' logs write a local time."""
+
+
+@dataclass(frozen=True)
+class StateRecord:
+    """One run's record in the state file: what its folder cannot say.
+
+    Every field but `outcome` is optional, as each write sets only what it knows: a run refused before it started has
+    no command or pid, a submitted one no attempts yet. In the file a field at its default is left out, so the keys
+    are those that were written.
+    """
+
+    outcome: Outcome
+    attempts: int = 0  # processes started for the run, by any executor
+    exit_code: int | None = None  # of the last attempt that ended (2: its folder was refused)
+    action: Action | None = None  # of the last attempt started
+    command: tuple[str, ...] | None = None
+    log: Path | None = None  # the run's log (every attempt appends to it)
+    executor: Executor | None = None
+    pid: int | None = None  # of the last attempt's `dcrl train`
+    job_id: str | None = None  # the submitit job that runs or ran it
+    started: str | None = None  # local time (`STAMP`) the last attempt started
+    ended: str | None = None  # and the last one ended
+    minutes: float | None = None  # the last ended attempt's wall minutes
+    error: str | None = None  # why its folder was refused, until an attempt starts
+
+    def to_json(self) -> dict[str, Any]:
+        """The record as the file holds it: the fields not at their default, enums as their values, paths as text."""
+        data: dict[str, Any] = {}
+        for record_field in dataclasses.fields(self):
+            value = getattr(self, record_field.name)
+            if value == record_field.default:
+                continue
+            if isinstance(value, enum.Enum):
+                value = value.value
+            elif isinstance(value, Path):
+                value = str(value)
+            elif isinstance(value, tuple):
+                value = list(value)
+            data[record_field.name] = value
+        return data
+
+    @classmethod
+    def from_json(cls, data: Any) -> StateRecord:
+        """A record as the file holds it. Keys it does not know are ignored (and so left out when the file is next
+        written); ValueError when a key it knows holds what no writer writes."""
+        if not isinstance(data, Mapping) or "outcome" not in data:
+            raise ValueError(f"a run's record is a table with an outcome, got {data!r}")
+        command = _read(data, "command", list)
+        if command is not None and not all(isinstance(word, str) for word in command):
+            raise ValueError(f"command = {command!r}; allowed: a list of strings")
+        log = _read(data, "log", str)
+        action = _read(data, "action", str)
+        executor = _read(data, "executor", str)
+        minutes = _read(data, "minutes", (int, float))
+        return cls(
+            outcome=Outcome(data["outcome"]),
+            attempts=_read(data, "attempts", int) or 0,
+            exit_code=_read(data, "exit_code", int),
+            action=None if action is None else Action(action),
+            command=None if command is None else tuple(command),
+            log=None if log is None else Path(log),
+            executor=None if executor is None else Executor(executor),
+            pid=_read(data, "pid", int),
+            job_id=_read(data, "job_id", str),
+            started=_read(data, "started", str),
+            ended=_read(data, "ended", str),
+            minutes=None if minutes is None else float(minutes),
+            error=_read(data, "error", str),
+        )
+
+
+def _read(data: Mapping[str, Any], key: str, kind: type | tuple[type, ...]) -> Any:
+    """`data[key]` if it is a `kind` (never a bool for a number), None when absent or null."""
+    value = data.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise ValueError(f"{key} = {value!r} in a run's record")
+    return value
+
+
 class StateFile:
-    """`<out>/experiment-state.json`: per run, its attempts, last outcome, exit code, log, job id.
+    """`<out>/experiment-state.json`: per run, its `StateRecord` (`{"runs": {name: record}}`).
 
     Read-modify-write under a flock of its own and replaced atomically, so queues and jobs that record at once
-    lose nothing; a missing or unreadable file reads as empty (nothing in it decides whether a run is finished).
+    lose nothing. A missing or unreadable file reads as empty, and a record no writer wrote as absent; keys a record
+    does not know are ignored. Either is gone once the file is written again: nothing in it decides whether a run is
+    finished, and every key dcrl writes is a field of `StateRecord`.
     """
 
     def __init__(self, path: Path) -> None:
         self.path = path
 
-    def read(self) -> dict[str, dict[str, Any]]:
+    def read(self) -> dict[str, StateRecord]:
         try:
             data = json.loads(self.path.read_text())
         except (OSError, json.JSONDecodeError):
             return {}
         runs = data.get("runs", {}) if isinstance(data, dict) else {}
-        return runs if isinstance(runs, dict) else {}
+        records = {}
+        for name, record in runs.items() if isinstance(runs, dict) else ():
+            with contextlib.suppress(ValueError):
+                records[name] = StateRecord.from_json(record)
+        return records
+
+    def record_start(
+        self,
+        name: str,
+        action: Action,
+        command: Sequence[str],
+        log: Path,
+        executor: Executor,
+        pid: int,
+        started: str,
+        job_id: str | None = None,
+    ) -> StateRecord:
+        """An attempt's process started: one attempt more, running; its action, command, log, executor, pid, start
+        time and, in a submitit job, the job's id. A refusal recorded before is over: the folder was accepted."""
+
+        def start(record: StateRecord | None) -> StateRecord:
+            record = record or StateRecord(Outcome.RUNNING)
+            return dataclasses.replace(
+                record,
+                outcome=Outcome.RUNNING,
+                attempts=record.attempts + 1,
+                action=action,
+                command=tuple(command),
+                log=log,
+                executor=executor,
+                pid=pid,
+                started=started,
+                job_id=record.job_id if job_id is None else job_id,
+                error=None,
+            )
+
+        return self._change(name, start)
+
+    def record_end(self, name: str, outcome: Outcome, exit_code: int, ended: str, minutes: float) -> StateRecord:
+        """An attempt ended: its outcome, exit code, end time and wall minutes."""
+
+        def end(record: StateRecord | None) -> StateRecord:
+            record = record or StateRecord(outcome)
+            return dataclasses.replace(record, outcome=outcome, exit_code=exit_code, ended=ended, minutes=minutes)
+
+        return self._change(name, end)
+
+    def record_outcome(self, name: str, outcome: Outcome, exit_code: int) -> StateRecord:
+        """An attempt's end known only by its outcome and exit code (a submitit job whose process died before it
+        recorded its run's end)."""
+
+        def end(record: StateRecord | None) -> StateRecord:
+            return dataclasses.replace(record or StateRecord(outcome), outcome=outcome, exit_code=exit_code)
+
+        return self._change(name, end)
+
+    def record_refused(self, name: str, error: str, log: Path) -> StateRecord:
+        """A run that could not start (its folder refused): failed, exit code 2, with why, and its log."""
+
+        def refuse(record: StateRecord | None) -> StateRecord:
+            record = record or StateRecord(Outcome.FAILED)
+            return dataclasses.replace(record, outcome=Outcome.FAILED, exit_code=2, error=error, log=log)
+
+        return self._change(name, refuse)
+
+    def record_submitted(self, name: str, job_id: str, executor: Executor) -> StateRecord:
+        """A submitit job will run it: the job's id and executor; submitted."""
+
+        def submit(record: StateRecord | None) -> StateRecord:
+            record = record or StateRecord(Outcome.SUBMITTED)
+            return dataclasses.replace(record, outcome=Outcome.SUBMITTED, job_id=job_id, executor=executor)
+
+        return self._change(name, submit)
 
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
@@ -789,13 +965,14 @@ class StateFile:
         finally:
             os.close(fd)
 
-    def update(self, name: str, **values: Any) -> dict[str, Any]:
-        """Set `values` in run `name`'s record (`attempts=+1` style counting is the caller's); the new record."""
+    def _change(self, name: str, change: Callable[[StateRecord | None], StateRecord]) -> StateRecord:
+        """Replace run `name`'s record by `change(record)` (None when it has none); the new record."""
         with self._locked():
-            runs = self.read()
-            record = {**runs.get(name, {}), **values}
-            runs[name] = record
+            records = self.read()
+            record = change(records.get(name))
+            records[name] = record
             temporary = self.path.with_name(self.path.name + f".{os.getpid()}.tmp")
+            runs = {run: each.to_json() for run, each in records.items()}
             temporary.write_text(json.dumps({"runs": runs}, indent=2, sort_keys=True) + "\n")
             os.replace(temporary, self.path)
             return record
@@ -806,18 +983,18 @@ class StateFile:
 
 @dataclass(frozen=True)
 class Ticket:
-    """What a job needs to run one run, in plain values (submitit pickles it to the job)."""
+    """What a job needs to run one run, in plain values and enums (submitit pickles it to the job)."""
 
     name: str
     out: str
     folder: str
     serial: bool
     config: dict[str, Any]  # the grid's validated RunConfig of the run, config.json's layout
-    executor: str
+    executor: Executor
     torch_threads: int | None = None  # for a new run whose config leaves them automatic (runs sharing a machine)
 
     @classmethod
-    def of(cls, grid: Grid, run: GridRun, executor: str, torch_threads: int | None = None) -> Ticket:
+    def of(cls, grid: Grid, run: GridRun, executor: Executor, torch_threads: int | None = None) -> Ticket:
         return cls(run.name, str(grid.out), str(run.folder), grid.serial, run.config.to_dict(), executor, torch_threads)
 
     @property
@@ -831,6 +1008,10 @@ class Ticket:
     @property
     def config_file(self) -> Path:
         return Path(self.out) / "configs" / f"{self.name}.json"
+
+    @property
+    def state_file(self) -> Path:
+        return Path(self.out) / STATE_FILE
 
 
 @dataclass(frozen=True)
@@ -856,7 +1037,7 @@ class Attempt:
     def launch(self, job_id: str | None = None) -> subprocess.Popen[bytes]:
         ticket = self.ticket
         ticket.log.parent.mkdir(parents=True, exist_ok=True)
-        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        stamp = time.strftime(STAMP)
         with ticket.log.open("a") as log:
             log.write(
                 f"=== {stamp} {self.decision.action.value} ({self.decision.reason}): {shlex.join(self.command)}\n"
@@ -874,33 +1055,30 @@ class Attempt:
                 preexec_fn=_ignore_time_limit_warning,
             )
         self.lock.describe(self.process.pid)
-        record = StateFile(Path(ticket.out) / STATE_FILE).read().get(ticket.name, {})
-        StateFile(Path(ticket.out) / STATE_FILE).update(
+        StateFile(ticket.state_file).record_start(
             ticket.name,
-            attempts=int(record.get("attempts", 0)) + 1,
-            outcome="running",
-            action=self.decision.action.value,
+            action=self.decision.action,
             command=self.command,
-            log=str(ticket.log),
+            log=ticket.log,
             executor=ticket.executor,
             pid=self.process.pid,
             started=stamp,
-            **({"job_id": job_id} if job_id is not None else {}),
+            job_id=job_id,
         )
         return self.process
 
-    def end(self, exit_code: int, stopping: bool = False) -> str:
+    def end(self, exit_code: int, stopping: bool = False) -> Outcome:
         """Record the attempt's outcome (from the folder and the exit code; `stopping`: the queue stopped it) and
         release the lock; the outcome."""
         ticket = self.ticket
         try:
             finished = is_finished(read_progress(Path(ticket.folder)), ticket.run_config)
             outcome = outcome_of(exit_code, finished, stopping)
-            StateFile(Path(ticket.out) / STATE_FILE).update(
+            StateFile(ticket.state_file).record_end(
                 ticket.name,
                 outcome=outcome,
                 exit_code=exit_code,
-                ended=time.strftime("%Y-%m-%d %H:%M:%S"),
+                ended=time.strftime(STAMP),
                 minutes=round((time.time() - self.started) / 60, 2),
             )
         finally:
@@ -938,10 +1116,8 @@ def record_failure(ticket: Ticket, message: str) -> None:
     """A run that could not even start (its folder refused): failed, with why, in the state file and its log."""
     ticket.log.parent.mkdir(parents=True, exist_ok=True)
     with ticket.log.open("a") as log:
-        log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} not started: {message}\n")
-    StateFile(Path(ticket.out) / STATE_FILE).update(
-        ticket.name, outcome="failed", exit_code=2, error=message, log=str(ticket.log)
-    )
+        log.write(f"=== {time.strftime(STAMP)} not started: {message}\n")
+    StateFile(ticket.state_file).record_refused(ticket.name, error=message, log=ticket.log)
 
 
 class RunJob:
@@ -985,7 +1161,7 @@ class RunJob:
         if self._attempt is None:  # checkpoint() stopped the run and recorded it
             return code
         self._attempt = None
-        print(f"{ticket.name}: {attempt.end(code)} (exit code {code})", flush=True)
+        print(f"{ticket.name}: {attempt.end(code).value} (exit code {code})", flush=True)
         return code
 
     def checkpoint(self, ticket: Ticket) -> Any:
@@ -1005,12 +1181,6 @@ class RunJob:
 
 
 # --- the queue on this machine --------------------------------------------------------------------------------------
-
-
-class Executor(enum.StrEnum):
-    LOCAL = "local"
-    SUBMITIT_LOCAL = "submitit-local"
-    SLURM = "slurm"
 
 
 def selected_runs(grid: Grid, only: Sequence[str] | None) -> list[GridRun]:
@@ -1104,7 +1274,7 @@ def run_queue(
     threads = threads_per_run(grid, parallel)
     pending = list(runs)
     running: list[_Launched] = []
-    outcomes: dict[str, str] = {}
+    outcomes: dict[str, Outcome] = {}
     elsewhere: list[str] = []
     signals: list[int] = []
     submitit_executor = _submitit_local_executor(grid) if executor is Executor.SUBMITIT_LOCAL else None
@@ -1141,7 +1311,7 @@ def run_queue(
                         os.kill(pid, signal.SIGTERM)
             while not stopping and pending and len(running) < parallel:
                 run = pending.pop(0)
-                ticket = Ticket.of(grid, run, executor.value, threads)
+                ticket = Ticket.of(grid, run, executor, threads)
                 started = _start(grid, run, ticket, submitit_executor, outcomes, elsewhere)
                 if started is not None:
                     running.append(started)
@@ -1173,16 +1343,17 @@ def _submitit_job_id() -> str | None:
         return None
 
 
-def _job_outcome(grid: Grid, run: GridRun, code: int, stopping: bool) -> str:
+def _job_outcome(grid: Grid, run: GridRun, code: int, stopping: bool) -> Outcome:
     """How a submitit job's run ended: as the job recorded it, else (the job process died first) from its folder."""
-    outcome = str(StateFile(grid.state_file).read().get(run.name, {}).get("outcome", ""))
-    if outcome in ("finished", "interrupted", "failed"):
-        return outcome
+    state = StateFile(grid.state_file)
+    record = state.read().get(run.name)
+    if record is not None and record.outcome.ended:
+        return record.outcome
     if is_finished(read_progress(run.folder), run.config):
-        outcome = "finished"
+        outcome = Outcome.FINISHED
     else:
-        outcome = "interrupted" if stopping else "failed"
-    StateFile(grid.state_file).update(run.name, outcome=outcome, exit_code=code)
+        outcome = Outcome.INTERRUPTED if stopping else Outcome.FAILED
+    state.record_outcome(run.name, outcome, exit_code=code)
     return outcome
 
 
@@ -1191,7 +1362,7 @@ def _start(
     run: GridRun,
     ticket: Ticket,
     submitit_executor: Any,
-    outcomes: dict[str, str],
+    outcomes: dict[str, Outcome],
     elsewhere: list[str],
 ) -> _Launched | None:
     if submitit_executor is not None:
@@ -1203,16 +1374,14 @@ def _start(
         if is_finished(read_progress(run.folder), run.config):
             return None
         job = submitit_executor.submit(RunJob(), ticket)
-        StateFile(grid.state_file).update(
-            run.name, job_id=str(job.job_id), executor=ticket.executor, outcome="submitted"
-        )
+        StateFile(grid.state_file).record_submitted(run.name, job_id=str(job.job_id), executor=ticket.executor)
         say(f"submit  {run.name}: job {job.job_id}; log {shown(grid.log_of(run))}")
         return _Launched(run, job=job)
     try:
         attempt = begin_attempt(ticket)
     except ConfigError as error:
         record_failure(ticket, str(error))
-        outcomes[run.name] = "failed"
+        outcomes[run.name] = Outcome.FAILED
         say(f"failed  {run.name}: {error}")
         return None
     if isinstance(attempt, Skipped):
@@ -1225,31 +1394,32 @@ def _start(
     return _Launched(run, attempt=attempt)
 
 
-def _report(grid: Grid, run: GridRun, outcome: str, code: int, seconds: float) -> None:
+def _report(grid: Grid, run: GridRun, outcome: Outcome, code: int, seconds: float) -> None:
     progress = read_progress(run.folder)
     success = f", test success {progress.last_success:.2f}" if progress.last_success is not None else ""
     where = f"{progress.env_steps:,d}/{run.config.schedule.total_env_steps:,d} env steps{success}"
-    if outcome == "failed":
+    if outcome is Outcome.FAILED:
         log = shown(grid.log_of(run))
         say(f"failed  {run.name}: exit code {code} after {seconds / 60:.1f} min at {where}; log {log}")
     else:
-        say(f"{outcome:<7} {run.name} after {seconds / 60:.1f} min: {where}")
+        say(f"{outcome.value:<7} {run.name} after {seconds / 60:.1f} min: {where}")
 
 
 def _summary(
-    grid: Grid, runs: Sequence[GridRun], outcomes: Mapping[str, str], elsewhere: Sequence[str], interrupted: bool
+    grid: Grid, runs: Sequence[GridRun], outcomes: Mapping[str, Outcome], elsewhere: Sequence[str], interrupted: bool
 ) -> int:
     """The totals per state, the failures with their logs; the queue's exit code."""
     states = {run.name: status_of(grid, run).state for run in runs}
     counts = {state: sum(1 for s in states.values() if s == state) for state in RunState}
     totals = ", ".join(f"{count} {state.value}" for state, count in counts.items() if count)
     typer.echo(f"{grid.path}: {_runs(len(runs))}: {totals}")
-    failed = [name for name, outcome in outcomes.items() if outcome == "failed"]
+    failed = [name for name, outcome in outcomes.items() if outcome is Outcome.FAILED]
     records = StateFile(grid.state_file).read()
     for name in failed:
-        record = records.get(name, {})
-        why = record.get("error") or f"exit code {record.get('exit_code')}"
-        typer.echo(f"  failed: {name}: {why}; log {shown(Path(record.get('log', grid.out / 'logs' / name)))}")
+        record = records.get(name)
+        why = _failure(record)
+        log = record.log if record is not None and record.log is not None else grid.out / "logs" / name
+        typer.echo(f"  failed: {name}: {why}; log {shown(log)}")
     if elsewhere:
         typer.echo(f"  running in another queue, not started here: {', '.join(elsewhere)}")
     again = f"dcrl experiment run {shlex.quote(str(grid.path))}"
@@ -1285,11 +1455,16 @@ def submit_slurm(grid: Grid, runs: Sequence[GridRun], wait: bool) -> int:
         if lock_holder(lock_path(grid.out, run.name)) is not None:
             typer.echo(f"skip    {run.name}: running")
             continue
-        job_id = records.get(run.name, {}).get("job_id")
-        if job_id and records[run.name].get("executor") == Executor.SLURM and _slurm_job_waiting(grid, job_id):
-            typer.echo(f"skip    {run.name}: already submitted as job {job_id}")
+        record = records.get(run.name)
+        if (
+            record is not None
+            and record.job_id
+            and record.executor is Executor.SLURM
+            and _slurm_job_waiting(grid, record.job_id)
+        ):
+            typer.echo(f"skip    {run.name}: already submitted as job {record.job_id}")
             continue
-        tickets.append(Ticket.of(grid, run, Executor.SLURM.value))
+        tickets.append(Ticket.of(grid, run, Executor.SLURM))
     if not tickets:
         typer.echo("nothing to submit: every run is finished, running or submitted")
         return 0
@@ -1302,7 +1477,7 @@ def submit_slurm(grid: Grid, runs: Sequence[GridRun], wait: bool) -> int:
     jobs = executor.map_array(RunJob(), tickets)
     state = StateFile(grid.state_file)
     for ticket, job in zip(tickets, jobs, strict=True):
-        state.update(ticket.name, job_id=str(job.job_id), executor=Executor.SLURM.value, outcome="submitted")
+        state.record_submitted(ticket.name, job_id=str(job.job_id), executor=Executor.SLURM)
         typer.echo(f"submit  {ticket.name}: job {job.job_id}")
     typer.echo(f"submitted {_runs(len(jobs))}; follow them with: dcrl experiment status {shlex.quote(str(grid.path))}")
     if not wait:
@@ -1314,7 +1489,9 @@ def submit_slurm(grid: Grid, runs: Sequence[GridRun], wait: bool) -> int:
         typer.echo("stopped waiting; the jobs go on (scancel stops them, each with a checkpoint)")
         return 130
     records = StateFile(grid.state_file).read()
-    outcomes = {ticket.name: str(records.get(ticket.name, {}).get("outcome", "failed")) for ticket in tickets}
+    outcomes = {
+        ticket.name: records[ticket.name].outcome if ticket.name in records else Outcome.FAILED for ticket in tickets
+    }
     return _summary(grid, runs, outcomes, [], interrupted=False)
 
 
@@ -1350,7 +1527,7 @@ class RunStatus:
 
 
 def run_state(
-    progress: FolderProgress, finished: bool, holder: Mapping[str, Any] | None, record: Mapping[str, Any]
+    progress: FolderProgress, finished: bool, holder: Mapping[str, Any] | None, record: StateRecord | None
 ) -> tuple[RunState, str]:
     """A run's state: finished (its folder), running (a process holds its lock), failed (its last attempt, per the
     state file), interrupted (progress or a checkpoint, not running), else pending; with a note saying more."""
@@ -1358,23 +1535,29 @@ def run_state(
         return RunState.FINISHED, ""
     if holder is not None:
         return RunState.RUNNING, f"pid {holder.get('pid')} on {holder.get('host')}"
-    if record.get("outcome") == "failed":
-        why = record.get("error") or f"exit code {record.get('exit_code')}"
-        return RunState.FAILED, f"{why}; log {record.get('log', '')}"
+    if record is not None and record.outcome is Outcome.FAILED:
+        return RunState.FAILED, f"{_failure(record)}; log {record.log or ''}"
     if progress.epochs or progress.serial_checkpoint or progress.learner_checkpoint:
         return RunState.INTERRUPTED, ""
-    if record.get("outcome") == "submitted":
-        return RunState.PENDING, f"job {record.get('job_id')}"
+    if record is not None and record.outcome is Outcome.SUBMITTED:
+        return RunState.PENDING, f"job {record.job_id}"
     return RunState.PENDING, ""
 
 
-def status_of(grid: Grid, run: GridRun, records: Mapping[str, Mapping[str, Any]] | None = None) -> RunStatus:
+def _failure(record: StateRecord | None) -> str:
+    """Why a run failed, as its record says: the refusal of its folder, else its exit code."""
+    if record is not None and record.error:
+        return record.error
+    return f"exit code {None if record is None else record.exit_code}"
+
+
+def status_of(grid: Grid, run: GridRun, records: Mapping[str, StateRecord] | None = None) -> RunStatus:
     progress = read_progress(run.folder)
-    record = (records if records is not None else StateFile(grid.state_file).read()).get(run.name, {})
+    record = (records if records is not None else StateFile(grid.state_file).read()).get(run.name)
     state, note = run_state(
         progress, is_finished(progress, run.config), lock_holder(lock_path(grid.out, run.name)), record
     )
-    return RunStatus(run, state, progress, note, int(record.get("attempts", 0)))
+    return RunStatus(run, state, progress, note, 0 if record is None else record.attempts)
 
 
 STATE_STYLES = {
@@ -1568,13 +1751,15 @@ def draw_wall_time(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[list[Pa
     methods = figure_methods(grid, spec)
     measured = []
     notes = []
-    for run in selected:
+    missing = []
+    for run in selected:  # each folder read once: a run may add an epoch between two reads
         progress = read_progress(run.folder)
         if progress.epochs:
             measured.append((run.method, run.task, progress.wall_seconds, progress.env_steps))
+        else:
+            missing.append(run.name)
     if not measured:
         raise FigureError("nothing to tabulate yet (no selected run has a finished epoch)")
-    missing = [run.name for run in selected if not read_progress(run.folder).epochs]
     if missing:
         notes.append(f"runs without an epoch yet, left out: {', '.join(missing)}")
     labels = {method: grid.label(method, spec.labels) for method in methods}
@@ -1684,12 +1869,12 @@ def run_command(
         threads = threads_per_run(grid, parallel) if executor is not Executor.SLURM else None
         for run, decision in planned:
             if isinstance(decision, Skipped):
-                counts["running"] = counts.get("running", 0) + 1
-                typer.echo(f"  {'running':<8} {run.name}: {decision.reason}")
+                counts[RunState.RUNNING.value] = counts.get(RunState.RUNNING.value, 0) + 1
+                typer.echo(f"  {RunState.RUNNING.value:<8} {run.name}: {decision.reason}")
                 continue
             counts[decision.action.value] = counts.get(decision.action.value, 0) + 1
             typer.echo(f"  {decision.action.value:<8} {run.name}: {decision.reason}")
-            ticket = Ticket.of(grid, run, executor.value, threads)
+            ticket = Ticket.of(grid, run, executor, threads)
             command = train_command(decision, run.folder, run.config, grid.serial, ticket.config_file)
             if command:
                 typer.echo(f"           {shlex.join(command)}")

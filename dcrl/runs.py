@@ -24,12 +24,14 @@ import io
 import json
 import os
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
+from dcrl.settings import declared_settings
 
 if TYPE_CHECKING:
     from dcrl.goal_scatter import GoalView
@@ -367,6 +369,56 @@ def load_run_config(path: Path) -> RunConfig:
     if not file.is_file():
         raise ConfigError(f"{path} is not a run folder: it has no config.json")
     return RunConfig.from_dict(json.loads(file.read_text()))
+
+
+@dataclass(frozen=True)
+class SettingDifference:
+    """A setting whose value in a run folder's config.json (`saved`) is not the one asked for (`wanted`); both in
+    config.json's plain form (a strategy's name, a path's text), as the file holds them."""
+
+    name: str
+    """Dotted as in the settings table and the layout of config.json: `seed`, `ddpg.batch_size`."""
+    saved: Any
+    wanted: Any
+
+    def as_grid_note(self) -> str:
+        """`ddpg.batch_size = 64 there, 256 in the grid`, the values as JSON: how `dcrl experiment` names it."""
+        return f"{self.name} = {json.dumps(self.saved)} there, {json.dumps(self.wanted)} in the grid"
+
+    def as_resume_note(self) -> str:
+        """`seed (0 there, 3 here)`, the values as Python writes them: how `dcrl.train(resume=True)` names it."""
+        return f"{self.name} ({self.saved!r} there, {self.wanted!r} here)"
+
+
+def config_differences(saved: RunConfig, wanted: RunConfig, may_differ: Collection[str]) -> list[SettingDifference]:
+    """Every setting outside `may_differ` (dotted names) whose value in `saved`, a run folder's config.json, is not
+    the one in `wanted`; in the settings' declaration order.
+
+    The one comparison of a folder's config with a config, behind `dcrl experiment` (does the folder hold the grid's
+    run?) and `dcrl.train(resume=True)` (is this the run's own config?); each caller has its own `may_differ`. The
+    configs are compared as given: config.json was written resolved (`RunConfig.resolved`), so a caller resolves
+    `wanted` as far as the settings it compares need. ValueError when `may_differ` names a setting that does not
+    exist (a misspelt name would allow nothing, silently).
+    """
+    names = [entry.name for entry in declared_settings(RunConfig)]
+    unknown = sorted(set(may_differ) - set(names))
+    if unknown:
+        raise ValueError(f"may_differ names {', '.join(unknown)}: no setting; allowed: {', '.join(names)}")
+    there, here = _plain_settings(saved), _plain_settings(wanted)
+    return [
+        SettingDifference(name, there[name], here[name])
+        for name in names
+        if name not in may_differ and there[name] != here[name]
+    ]
+
+
+def _plain_settings(config: RunConfig) -> dict[str, Any]:
+    """Each setting's value in config.json's form, by its dotted name."""
+    data = config.to_dict()
+    return {
+        entry.name: data[entry.section][entry.key] if entry.section else data[entry.key]
+        for entry in declared_settings(RunConfig)
+    }
 
 
 def read_metrics(path: Path) -> list[dict[str, float]]:

@@ -18,16 +18,22 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+import dcrl.runs
+from dcrl.api import RESUME_MAY_DIFFER, checked_resume_config
 from dcrl.cli import app
-from dcrl.config import RunConfig
+from dcrl.config import Ranking, RunConfig
 from dcrl.errors import ConfigError
 from dcrl.experiment import (
+    GRID_MAY_DIFFER,
     Action,
+    Executor,
     FolderProgress,
+    Outcome,
     RunLock,
     RunState,
     Skipped,
     StateFile,
+    StateRecord,
     Ticket,
     WallTime,
     _ignore_time_limit_warning,
@@ -47,7 +53,7 @@ from dcrl.experiment import (
 )
 from dcrl.goal_scatter import GoalView, save_goal_view
 from dcrl.plots import labelled_curves, make_run
-from dcrl.runs import METRIC_COLUMNS, read_metrics
+from dcrl.runs import METRIC_COLUMNS, SettingDifference, config_differences, read_metrics
 
 from .harness import ProcessOwner, wait_until
 
@@ -299,14 +305,89 @@ def test_a_folder_with_other_settings_is_refused_naming_them(tmp_path):
     assert decision_of(write_folder(tmp_path / "same", moved, [100], checkpoint="resume.pt")).action is Action.RESUME
 
 
+def reference_differences(saved: RunConfig, wanted: RunConfig, may_differ: tuple[str, ...]) -> set[tuple]:
+    """Plainly: config.json's layout flattened to dotted names, every value compared."""
+
+    def flat(data: dict, prefix: str = "") -> dict:
+        items: dict = {}
+        for key, value in data.items():
+            items.update(flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+        return items
+
+    there, here = flat(saved.to_dict()), flat(wanted.to_dict())
+    assert set(there) == set(here)
+    return {(k, there[k], here[k]) for k in there if k not in may_differ and there[k] != here[k]}
+
+
+def test_a_folders_config_is_compared_setting_by_setting_and_allowed_settings_may_differ():
+    saved = dataclasses.replace(CONFIG, device="cpu", torch_threads=1)
+    wanted = dataclasses.replace(
+        saved,
+        seed=3,
+        device="cuda",
+        torch_threads=4,
+        ddpg=dataclasses.replace(saved.ddpg, gamma=0.9),
+        curriculum=dataclasses.replace(saved.curriculum, ranking=Ranking.DENSITY),
+    )
+    allowed = ("device", "torch_threads")
+    differences = config_differences(saved, wanted, allowed)
+    # Each named with both values as config.json holds them, in the settings' declaration order.
+    assert differences == [
+        SettingDifference("seed", 0, 3),
+        SettingDifference("ddpg.gamma", 0.98, 0.9),
+        SettingDifference("curriculum.ranking", "entropy", "density"),
+    ]
+    assert {(d.name, d.saved, d.wanted) for d in differences} == reference_differences(saved, wanted, allowed)
+    everything = config_differences(saved, wanted, ())
+    assert {(d.name, d.saved, d.wanted) for d in everything} == reference_differences(saved, wanted, ())
+    assert [d.name for d in everything] == ["seed", "torch_threads", "device", "ddpg.gamma", "curriculum.ranking"]
+    assert config_differences(saved, saved, ()) == []
+    # The two messages that name them.
+    assert differences[2].as_grid_note() == 'curriculum.ranking = "entropy" there, "density" in the grid'
+    assert differences[2].as_resume_note() == "curriculum.ranking ('entropy' there, 'density' here)"
+    with pytest.raises(ValueError, match="may_differ names devise: no setting"):
+        config_differences(saved, wanted, ("devise",))
+
+
+def test_dcrl_experiment_and_a_resume_compare_through_the_one_function_each_with_its_own_rule(tmp_path, monkeypatch):
+    calls = []
+    compare = dcrl.runs.config_differences
+
+    def spy(saved: RunConfig, wanted: RunConfig, may_differ: tuple[str, ...]) -> list[SettingDifference]:
+        calls.append(may_differ)
+        return compare(saved, wanted, may_differ)
+
+    monkeypatch.setattr(dcrl.runs, "config_differences", spy)
+    other = dataclasses.replace(CONFIG, ddpg=dataclasses.replace(CONFIG.ddpg, batch_size=64))
+    folder = write_folder(tmp_path / "run", other, [100], checkpoint="resume.pt")
+    with pytest.raises(ConfigError, match=r"\(ddpg.batch_size = 64 there, 256 in the grid\)"):
+        decision_of(folder)
+    own = RunConfig.from_dict(json.loads((folder / "config.json").read_text()))
+    batch = dataclasses.replace(own, ddpg=dataclasses.replace(own.ddpg, batch_size=256))
+    with pytest.raises(ConfigError, match=r"not: ddpg.batch_size \(64 there, 256 here\)$"):
+        checked_resume_config(batch, folder)
+    assert calls == [GRID_MAY_DIFFER, RESUME_MAY_DIFFER]
+    # The grid lets threads differ (the queue picks them per machine); a resume keeps the run's own.
+    assert set(GRID_MAY_DIFFER) - set(RESUME_MAY_DIFFER) == {"torch_threads"}
+    assert set(RESUME_MAY_DIFFER) == {"schedule.total_env_steps", "device", "run_dir"}
+    threads = dataclasses.replace(other, torch_threads=7)
+    assert decision_of(folder, threads).action is Action.RESUME
+    with pytest.raises(ConfigError, match=r"not: torch_threads \(1 there, 7 here\)$"):
+        checked_resume_config(dataclasses.replace(own, torch_threads=7), folder)
+    longer = dataclasses.replace(own.schedule, total_env_steps=800)
+    moved = dataclasses.replace(own, schedule=longer, run_dir=tmp_path / "elsewhere")
+    assert checked_resume_config(moved, folder).schedule.total_env_steps == 800
+
+
 @pytest.mark.parametrize(
     ("code", "finished", "outcome"),
-    [(0, True, "finished"), (1, True, "finished"), (0, False, "interrupted"), (130, False, "interrupted"),
-     (143, False, "interrupted"), (-signal.SIGTERM, False, "interrupted"), (-signal.SIGINT, False, "interrupted"),
-     (1, False, "failed"), (2, False, "failed"), (-signal.SIGKILL, False, "failed")],
+    [(0, True, Outcome.FINISHED), (1, True, Outcome.FINISHED), (0, False, Outcome.INTERRUPTED),
+     (130, False, Outcome.INTERRUPTED), (143, False, Outcome.INTERRUPTED),
+     (-signal.SIGTERM, False, Outcome.INTERRUPTED), (-signal.SIGINT, False, Outcome.INTERRUPTED),
+     (1, False, Outcome.FAILED), (2, False, Outcome.FAILED), (-signal.SIGKILL, False, Outcome.FAILED)],
 )  # fmt: skip
 def test_outcomes_of_exit_codes(code, finished, outcome):
-    assert outcome_of(code, finished) == outcome
+    assert outcome_of(code, finished) is outcome
 
 
 def progress(epochs: int = 0, checkpoint: bool = False) -> FolderProgress:
@@ -316,13 +397,13 @@ def progress(epochs: int = 0, checkpoint: bool = False) -> FolderProgress:
 @pytest.mark.parametrize(
     ("folder", "finished", "holder", "record", "state"),
     [
-        (progress(4, True), True, None, {"outcome": "failed"}, RunState.FINISHED),
-        (progress(1, True), False, {"pid": 5, "host": "h"}, {"outcome": "failed"}, RunState.RUNNING),
-        (progress(1, True), False, None, {"outcome": "failed", "exit_code": 1}, RunState.FAILED),
-        (progress(1, True), False, None, {"outcome": "interrupted"}, RunState.INTERRUPTED),
-        (progress(0, True), False, None, {}, RunState.INTERRUPTED),  # stopped before its first epoch
-        (progress(), False, None, {}, RunState.PENDING),
-        (progress(), False, None, {"outcome": "submitted", "job_id": "17"}, RunState.PENDING),
+        (progress(4, True), True, None, StateRecord(Outcome.FAILED), RunState.FINISHED),
+        (progress(1, True), False, {"pid": 5, "host": "h"}, StateRecord(Outcome.FAILED), RunState.RUNNING),
+        (progress(1, True), False, None, StateRecord(Outcome.FAILED, exit_code=1), RunState.FAILED),
+        (progress(1, True), False, None, StateRecord(Outcome.INTERRUPTED), RunState.INTERRUPTED),
+        (progress(0, True), False, None, None, RunState.INTERRUPTED),  # stopped before its first epoch
+        (progress(), False, None, None, RunState.PENDING),
+        (progress(), False, None, StateRecord(Outcome.SUBMITTED, job_id="17"), RunState.PENDING),
     ],
 )
 def test_the_state_of_a_run(folder, finished, holder, record, state):
@@ -345,7 +426,7 @@ def test_a_run_lock_is_held_by_the_run_process_that_inherits_it_and_by_nothing_a
     holder = lock_holder(path)
     assert holder is not None and holder["pid"] == child.pid and holder["queue_pid"] == os.getpid()
     grid = load_grid(write_grid(tmp_path, BASE_GRID))
-    ticket = Ticket.of(grid, grid.runs[0], "local")
+    ticket = Ticket.of(grid, grid.runs[0], Executor.LOCAL)
     ticket = dataclasses.replace(ticket, out=str(tmp_path), name="run")
     skipped = begin_attempt(ticket)
     assert isinstance(skipped, Skipped) and skipped.running and f"pid {child.pid}" in skipped.reason
@@ -358,15 +439,76 @@ def test_a_run_lock_is_held_by_the_run_process_that_inherits_it_and_by_nothing_a
 def test_the_state_file_keeps_every_runs_record_and_reads_empty_when_lost(tmp_path):
     state = StateFile(tmp_path / "experiment-state.json")
     assert state.read() == {}
-    state.update("a", attempts=1, outcome="running")
-    state.update("b", attempts=1, outcome="failed", exit_code=1)
-    state.update("a", outcome="finished", exit_code=0)
-    assert state.read() == {
-        "a": {"attempts": 1, "outcome": "finished", "exit_code": 0},
-        "b": {"attempts": 1, "outcome": "failed", "exit_code": 1},
-    }
+    log = tmp_path / "logs" / "a.log"
+    command = ["python", "-m", "dcrl", "train"]
+    state.record_submitted("a", job_id="7_0", executor=Executor.SLURM)
+    state.record_start("a", Action.START, command, log, Executor.SLURM, pid=41, started="2024-01-02 03:04:05")
+    state.record_refused("b", error="its folder holds a distributed run", log=tmp_path / "logs" / "b.log")
+    state.record_end("a", Outcome.FAILED, exit_code=1, ended="2024-01-02 04:04:05", minutes=60.0)
+    state.record_start("a", Action.RESUME, command, log, Executor.LOCAL, pid=42, started="2024-01-02 05:00:00")
+    state.record_end("a", Outcome.FINISHED, exit_code=0, ended="2024-01-02 06:00:00", minutes=60.0)
+    a = StateRecord(
+        Outcome.FINISHED, attempts=2, exit_code=0, action=Action.RESUME, command=tuple(command), log=log,
+        executor=Executor.LOCAL, pid=42, job_id="7_0", started="2024-01-02 05:00:00", ended="2024-01-02 06:00:00",
+        minutes=60.0,
+    )  # fmt: skip
+    b = StateRecord(Outcome.FAILED, exit_code=2, log=tmp_path / "logs" / "b.log", error=state.read()["b"].error)
+    assert state.read() == {"a": a, "b": b}
+    # The file's keys and values are those the queue always wrote (a field at its default is no key).
+    assert json.loads(state.path.read_text()) == {
+        "runs": {
+            "a": {"attempts": 2, "outcome": "finished", "exit_code": 0, "action": "resume", "command": command,
+                  "log": str(log), "executor": "local", "pid": 42, "job_id": "7_0", "started": "2024-01-02 05:00:00",
+                  "ended": "2024-01-02 06:00:00", "minutes": 60.0},
+            "b": {"outcome": "failed", "exit_code": 2, "error": "its folder holds a distributed run",
+                  "log": str(tmp_path / "logs" / "b.log")},
+        }
+    }  # fmt: skip
+    # A start after a refusal: the folder was accepted, so the refusal no longer says why the run fails.
+    state.record_start("b", Action.START, command, log, Executor.LOCAL, pid=43, started="2024-01-03 00:00:00")
+    assert state.read()["b"].error is None and state.read()["b"].attempts == 1
+    # A submitit job whose process died before it recorded the end: outcome and exit code only.
+    state.record_outcome("b", Outcome.INTERRUPTED, exit_code=130)
+    assert (state.read()["b"].outcome, state.read()["b"].exit_code, state.read()["b"].ended) == (
+        Outcome.INTERRUPTED, 130, None
+    )  # fmt: skip
     (tmp_path / "experiment-state.json").write_text("{ not json")
     assert state.read() == {}
+
+
+def test_a_state_file_record_reads_back_and_ignores_what_it_does_not_know():
+    full = StateRecord(
+        Outcome.RUNNING, attempts=3, exit_code=-15, action=Action.RESTART, command=("a", "b"), log=Path("out/x.log"),
+        executor=Executor.SUBMITIT_LOCAL, pid=9, job_id="12", started="s", ended="e", minutes=1.5, error="why",
+    )  # fmt: skip
+    assert StateRecord.from_json(full.to_json()) == full
+    assert StateRecord.from_json(json.loads(json.dumps(full.to_json()))) == full
+    assert StateRecord(Outcome.SUBMITTED).to_json() == {"outcome": "submitted"}
+    assert StateRecord.from_json({"outcome": "finished", "host": "h"}) == StateRecord(Outcome.FINISHED)
+    assert StateRecord.from_json({"outcome": "failed", "minutes": 2}).minutes == 2.0
+    for broken in (
+        {},
+        {"outcome": "done"},
+        {"outcome": "failed", "pid": "9"},
+        {"outcome": "failed", "attempts": True},
+        {"outcome": "failed", "command": [1]},
+        {"outcome": "failed", "executor": "cloud"},
+        ["failed"],
+    ):
+        with pytest.raises(ValueError):
+            StateRecord.from_json(broken)  # fmt: skip
+
+
+def test_a_state_file_reads_a_record_no_writer_wrote_as_absent(tmp_path):
+    state = StateFile(tmp_path / "experiment-state.json")
+    runs = {"a": {"outcome": "finished", "attempts": 1}, "b": {"outcome": "exploded"}, "c": "failed"}
+    state.path.write_text(json.dumps({"runs": runs}))
+    assert state.read() == {"a": StateRecord(Outcome.FINISHED, attempts=1)}
+    state.record_outcome("d", Outcome.FAILED, exit_code=1)
+    assert json.loads(state.path.read_text())["runs"] == {
+        "a": {"outcome": "finished", "attempts": 1},
+        "d": {"outcome": "failed", "exit_code": 1},
+    }
 
 
 # --- dry run and status on hand-made folders ------------------------------------------------------------------------
@@ -396,9 +538,9 @@ def hand_made(tmp_path: Path) -> Path:
     write_folder(out / "FetchReach-v4-her-s1", dataclasses.replace(config, seed=1), [100, 200], [0.3, 0.1], "resume.pt")
     write_folder(out / "FetchReach-v4-her-s2", dataclasses.replace(config, seed=2), [])
     write_folder(out / "FetchReach-v4-her-s3", dataclasses.replace(config, seed=3), [100], [0.0], "resume.pt")
-    StateFile(out / "experiment-state.json").update(
-        "FetchReach-v4-her-s3", attempts=2, outcome="failed", exit_code=1, log="out/logs/FetchReach-v4-her-s3.log"
-    )
+    # The state file as an earlier queue wrote it: read as it is.
+    s3 = {"attempts": 2, "outcome": "failed", "exit_code": 1, "log": "out/logs/FetchReach-v4-her-s3.log"}
+    (out / "experiment-state.json").write_text(json.dumps({"runs": {"FetchReach-v4-her-s3": s3}}))
     return grid_file
 
 
@@ -625,16 +767,16 @@ def test_an_interrupted_grid_resumes_and_finishes_every_run_exactly_once(interru
     for run in grid.runs:
         steps = [int(row["env_steps"]) for row in read_metrics(run.folder)]
         assert steps == [100, 200, 300, 400], (run.name, steps)  # strictly increasing, no epoch twice, all of them
-        assert records[run.name]["outcome"] == "finished"
+        assert records[run.name].outcome is Outcome.FINISHED
     for name in interrupted.resumable:  # stopped with a checkpoint, then continued from it
         log = (out / "logs" / f"{name}.log").read_text()
         assert "resuming at" in log, log
-        assert records[name]["attempts"] == 2 and records[name]["action"] == "resume"
+        assert records[name].attempts == 2 and records[name].action is Action.RESUME
     for name, (metrics, log) in interrupted.finished_before.items():  # never run again
         assert (out / name / "metrics.csv").read_text() == metrics
         assert (out / "logs" / f"{name}.log").read_text() == log
         assert log.count("\n=== ") + log.startswith("=== ") == 1 and "resuming at" not in log
-        assert records[name]["attempts"] == 1
+        assert records[name].attempts == 1
     # The same command once more: nothing left to do.
     result = invoke("run", interrupted.grid_file, "--dry-run")
     assert result.output.splitlines()[-1] == f"would skip {len(grid.runs)}"
@@ -742,9 +884,9 @@ def test_the_submitit_local_executor_runs_each_run_as_a_job_and_records_it(submi
     for run in grid.runs:
         assert [int(row["env_steps"]) for row in read_metrics(run.folder)] == [100, 200]
         record = records[run.name]
-        assert record["executor"] == "submitit-local" and record["outcome"] == "finished" and record["attempts"] == 1
-        assert record["job_id"] and f"submit  {run.name}: job {record['job_id']}" in submitted.output
-        assert any((grid.out / "submitit").rglob(f"{record['job_id']}_*_log.out"))  # submitit's own job log
+        assert (record.executor, record.outcome, record.attempts) == (Executor.SUBMITIT_LOCAL, Outcome.FINISHED, 1)
+        assert record.job_id and f"submit  {run.name}: job {record.job_id}" in submitted.output
+        assert any((grid.out / "submitit").rglob(f"{record.job_id}_*_log.out"))  # submitit's own job log
         assert "serial run of FetchReach-v4" in (grid.out / "logs" / f"{run.name}.log").read_text()
     assert submitted.output.splitlines()[-1] == f"{submitted.grid_file}: 2 runs: 2 finished"
 
@@ -830,9 +972,10 @@ def test_slurm_submits_every_unfinished_run_as_one_array_and_records_the_job_ids
     assert isinstance(function, RunJob) and isinstance(pickle.loads(pickle.dumps(function)), RunJob)
     names = [f"FetchReach-v4-her-s{seed}" for seed in (1, 2, 3, 4)]  # s0 is finished; the failed s3 is retried
     assert [ticket.name for ticket in tickets] == names
-    assert pickle.loads(pickle.dumps(tickets)) == tickets and all(t.executor == "slurm" for t in tickets)
+    assert pickle.loads(pickle.dumps(tickets)) == tickets and all(t.executor is Executor.SLURM for t in tickets)
     records = StateFile(out / "experiment-state.json").read()
-    assert [records[name]["job_id"] for name in names] == ["100_0", "100_1", "100_2", "100_3"]
+    assert [records[name].job_id for name in names] == ["100_0", "100_1", "100_2", "100_3"]
+    assert {records[name].outcome for name in names} == {Outcome.SUBMITTED}
     assert "submit  FetchReach-v4-her-s4: job 100_3" in result.output
     rows = status_rows(invoke("status", hand_made).output)
     assert rows["FetchReach-v4-her-s4"][1] == "pending" and "job 100_3" in " ".join(rows["FetchReach-v4-her-s4"])
@@ -860,7 +1003,7 @@ def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued
     monkeypatch.setattr("dcrl.experiment.train_command", lambda *args: stand_in)
     grid = load_grid(hand_made)
     run = grid.runs[4]
-    ticket = Ticket.of(grid, run, "slurm")
+    ticket = Ticket.of(grid, run, Executor.SLURM)
     job = RunJob()
     codes = []
     thread = threading.Thread(target=lambda: codes.append(job(ticket)))
@@ -877,14 +1020,14 @@ def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued
     assert isinstance(delayed.function, RunJob) and delayed.args == (ticket,)
     assert codes == [130]
     record = StateFile(grid.state_file).read()[run.name]
-    assert (record["outcome"], record["exit_code"], record["attempts"]) == ("interrupted", 130, 1)
+    assert (record.outcome, record.exit_code, record.attempts) == (Outcome.INTERRUPTED, 130, 1)
     assert lock_holder(lock_path(grid.out, run.name)) is None
 
 
 def test_any_exit_while_the_queue_stops_its_runs_is_an_interruption_not_a_failure():
-    assert outcome_of(-signal.SIGKILL, finished=False) == "failed"
-    assert outcome_of(-signal.SIGKILL, finished=False, stopping=True) == "interrupted"  # a third Ctrl-C
-    assert outcome_of(1, finished=True, stopping=True) == "finished"
+    assert outcome_of(-signal.SIGKILL, finished=False) is Outcome.FAILED
+    assert outcome_of(-signal.SIGKILL, finished=False, stopping=True) is Outcome.INTERRUPTED  # a third Ctrl-C
+    assert outcome_of(1, finished=True, stopping=True) is Outcome.FINISHED
 
 
 def test_a_run_ignores_slurms_time_limit_warning_so_submitit_can_stop_it_with_its_checkpoint():
