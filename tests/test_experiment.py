@@ -55,7 +55,7 @@ from dcrl.goal_scatter import GoalView, save_goal_view
 from dcrl.plots import labelled_curves, make_run
 from dcrl.runs import METRIC_COLUMNS, SettingDifference, config_differences, read_metrics
 
-from .harness import ProcessOwner, wait_until
+from .harness import ProcessOwner, alive, wait_until
 
 SMALL = """
 out = "out"
@@ -1036,3 +1036,137 @@ def test_a_run_ignores_slurms_time_limit_warning_so_submitit_can_stop_it_with_it
     probe = "import signal, sys; sys.exit(0 if signal.getsignal(signal.SIGUSR2) == signal.SIG_IGN else 3)"
     assert subprocess.run([sys.executable, "-c", probe]).returncode == 3  # by default it would kill the run
     assert subprocess.run([sys.executable, "-c", probe], preexec_fn=_ignore_time_limit_warning).returncode == 0
+
+
+# --- SIGTERM to the queue, and a distributed grid, for real ---------------------------------------------------------
+
+ONE_RUN = """
+out = "out"
+tasks = ["FetchReach-v4"]
+strategies = ["her"]
+seeds = [0]
+SERIAL
+
+[settings]
+preset = "single-worker"
+torch_threads = 1
+ddpg = { batch_size = 64, hidden_size = 32 }
+
+[settings.schedule]
+total_env_steps = BUDGET
+eval_every_env_steps = EVERY
+eval_episodes = 1
+samples_per_insert = 8
+"""
+
+
+def one_run_grid(folder: Path, budget: int, every: int = 100, serial: bool = True) -> Path:
+    """A grid of one tiny FetchReach run of her; rewritten in place when called again (a new budget)."""
+    text = ONE_RUN.replace("BUDGET", str(budget)).replace("EVERY", str(every))
+    return write_grid(folder, text.replace("SERIAL", "" if serial else "serial = false"))
+
+
+def test_sigterm_to_the_queue_stops_its_run_once_with_a_checkpoint_and_the_same_command_resumes_it(tmp_path):
+    """A job scheduler's (or `kill`'s) SIGTERM, not a Ctrl-C: the queue stops its run once, waits for it, exits 130
+    with the command that continues, records the run interrupted and lets go of its lock; the same command, on the
+    grid with a budget just past the checkpoint, resumes the run from it and finishes it."""
+    grid_file = one_run_grid(tmp_path, budget=100_000)  # far more than it can do before the signal
+    grid = load_grid(grid_file)
+    (run,) = grid.runs
+    lock = lock_path(grid.out, run.name)
+    checkpoint = run.folder / "checkpoints" / dcrl.runs.SERIAL_CHECKPOINT
+    command = [sys.executable, "-m", "dcrl", "experiment", "run", str(grid_file)]
+    first_log = tmp_path / "first.log"
+    owner = ProcessOwner()
+    try:
+        queue = owner.start(command, log=first_log, cwd=tmp_path)
+
+        def started_with_a_checkpoint() -> dict | None:
+            assert queue.poll() is None, first_log.read_text()
+            holder = lock_holder(lock)
+            return holder if checkpoint.is_file() and holder and holder.get("pid") else None
+
+        holder = wait_until("the run's first checkpoint", started_with_a_checkpoint, 300, first_log.read_text)
+        run_pid = int(holder["pid"])
+        queue.send_signal(signal.SIGTERM)
+        first_code = queue.wait(timeout=300)
+        first = first_log.read_text()
+        assert first_code == 130, first
+        assert "SIGTERM: stopping 1 run, each with a checkpoint after its round" in first
+        assert f"interrupted {run.name} after " in first
+        assert f"{grid_file}: 1 run: 1 interrupted" in first
+        assert f"continue with: dcrl experiment run {grid_file}" in first.splitlines()[-1]
+        # The run got one SIGTERM (a second would have stopped it mid-round), finished its round and exited 130.
+        run_log = grid.log_of(run).read_text()
+        assert run_log.count("SIGTERM: stopping after this round with a checkpoint") == 1, run_log
+        assert "interrupted: the run folder holds" not in run_log
+        assert f"continue with: dcrl train --serial --resume {run.folder}" in run_log
+        assert not alive(run_pid) and lock_holder(lock) is None  # waited for, and its lock is free
+        record = StateFile(grid.state_file).read()[run.name]
+        assert (record.outcome, record.exit_code, record.attempts) == (Outcome.INTERRUPTED, 130, 1)
+        assert (record.action, record.pid, record.executor) == (Action.START, run_pid, Executor.LOCAL)
+        stopped = read_progress(run.folder)
+        assert stopped.serial_checkpoint and 0 < stopped.env_steps < 100_000
+        rows = status_rows(invoke("status", grid_file).output)
+        assert rows[run.name][1:3] == ["interrupted", f"{stopped.env_steps:,d}/100,000"]
+
+        # A budget of one epoch more than the run has: unfinished, so the same command resumes it and finishes.
+        budget = stopped.env_steps + 100
+        one_run_grid(tmp_path, budget=budget)
+        dry_run = invoke("run", grid_file, "--dry-run").output
+        assert f"  resume   {run.name}: at {stopped.env_steps:,d}/{budget:,d} env steps" in dry_run, dry_run
+        second = owner.run(command, timeout=600, cwd=tmp_path)
+        output = second.stdout + second.stderr
+        assert second.returncode == 0, output
+        assert f"resume  {run.name}: at {stopped.env_steps:,d}/{budget:,d} env steps" in output
+        assert f"finished {run.name} after " in output and output.splitlines()[-1] == f"{grid_file}: 1 run: 1 finished"
+        run_log = grid.log_of(run).read_text()
+        assert f"resuming at {stopped.env_steps:,d} env steps" in run_log, run_log
+        assert [int(row["env_steps"]) for row in read_metrics(run.folder)] == list(range(100, budget + 1, 100))
+        record = StateFile(grid.state_file).read()[run.name]
+        assert (record.outcome, record.exit_code, record.attempts, record.action) == (
+            Outcome.FINISHED, 0, 2, Action.RESUME
+        )  # fmt: skip
+        assert lock_holder(lock) is None
+        assert status_rows(invoke("status", grid_file).output)[run.name][1] == "finished"
+    finally:
+        owner.close()
+        kill_locked_runs(grid.out)
+
+
+def test_a_distributed_grid_runs_the_embedded_dcrl_train_and_skips_the_finished_run_afterwards(processes, tmp_path):
+    """serial = false: the run is the distributed `dcrl train` (curriculum, learner and actors over loopback); it
+    finishes at its budget with the learner's resume checkpoint, and the grid run again leaves it alone."""
+    grid_file = one_run_grid(tmp_path, budget=400, every=200, serial=False)
+    grid = load_grid(grid_file)
+    (run,) = grid.runs
+    command = [sys.executable, "-m", "dcrl", "experiment", "run", str(grid_file)]
+    try:
+        first = processes.run(command, timeout=600, cwd=tmp_path)
+        output = first.stdout + first.stderr
+        assert first.returncode == 0, output + grid.log_of(run).read_text()
+        assert output.splitlines()[0].endswith("(distributed, 1 at a time, executor local)"), output
+        assert f"finished {run.name} after " in output and output.splitlines()[-1] == f"{grid_file}: 1 run: 1 finished"
+        run_log = grid.log_of(run).read_text()
+        assert "--serial" not in run_log.splitlines()[0] and "serial run of" not in run_log
+        assert f"run {run.name}: FetchReach-v4 (her), seed 0, 2 actors, loopback port " in run_log, run_log
+        assert (run.folder / "checkpoints" / dcrl.runs.LEARNER_CHECKPOINT).is_file()
+        assert not (run.folder / "checkpoints" / dcrl.runs.SERIAL_CHECKPOINT).exists()
+        assert [int(row["env_steps"]) for row in read_metrics(run.folder)] == [200, 400]
+        assert (run.folder / "logs" / "learner.log").is_file()  # the services' own logs: it ran distributed
+        record = StateFile(grid.state_file).read()[run.name]
+        assert (record.outcome, record.exit_code, record.attempts, record.action) == (
+            Outcome.FINISHED, 0, 1, Action.START
+        )  # fmt: skip
+        assert lock_holder(lock_path(grid.out, run.name)) is None
+        status = invoke("status", grid_file)
+        assert status_rows(status.output)[run.name][1:3] == ["finished", "400/400"], status.output
+        metrics = (run.folder / "metrics.csv").read_text()
+        again = processes.run(command, timeout=300, cwd=tmp_path)
+        output = again.stdout + again.stderr
+        assert again.returncode == 0, output
+        assert "1 run already finished: skipped" in output and f"start   {run.name}" not in output, output
+        assert grid.log_of(run).read_text() == run_log and (run.folder / "metrics.csv").read_text() == metrics
+        assert StateFile(grid.state_file).read()[run.name].attempts == 1
+    finally:
+        kill_locked_runs(grid.out)
