@@ -545,12 +545,14 @@ def test_the_curriculum_service_writes_a_view_on_each_test_result_and_resumes_it
     assert [event.step for event in events(tmp_path / "curriculum").Images(GOAL_VIEW_TAG)] == [600, 1000]
 
 
-def test_a_curriculum_service_without_a_run_folder_writes_nothing(tmp_path, monkeypatch):
+def test_a_curriculum_service_without_a_run_folder_records_and_writes_nothing(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    # Nothing to record views for: no time spent on them either (the first would build an env to read the scene).
+    monkeypatch.setattr("dcrl.goal_scatter.scene_geometry", lambda env_id: pytest.fail("read the scene"))
     curriculum = service(None, RunConfig(env_id="FetchReach-v4"))
     curriculum.take_episode(reach_episode(np.random.default_rng(1)))
     curriculum.take_test_result(data.TestResult(env_steps=50, success_rate=0.0, episodes=1, policy_version=1))
-    assert list(tmp_path.iterdir()) == [] and curriculum.goal_recorder.epoch_ends == [50]
+    assert list(tmp_path.iterdir()) == [] and curriculum.goal_recorder is None
 
 
 def test_a_real_curriculum_process_writes_a_view_when_a_test_result_arrives(processes: ProcessOwner, tmp_path):

@@ -60,21 +60,23 @@ class CurriculumService:
         self.published: CurriculumState | None = None
         self.payload: bytes | None = None
         self.checkpoint = checkpoint
-        # Goal views go to the run folder; without one the recorder still keeps its epochs (for the checkpoint).
+        # Goal views go to the run folder; without one there is nothing to record them for, and no time is spent
+        # on them (the first view reads the scene: an env built, seconds in which the curriculum would not publish).
         self.run_dir = run_dir
-        self.goal_recorder = GoalRecorder(
-            self.task.env_id, config.curriculum.strategy.value, exploration_goals=config.curriculum.exploration_goals
+        curriculum = config.curriculum
+        self.goal_recorder = (
+            GoalRecorder(self.task.env_id, curriculum.strategy.value, exploration_goals=curriculum.exploration_goals)
+            if run_dir is not None
+            else None
         )
         self._goal_writer: Any = None  # SummaryWriter of <run_dir>/curriculum, opened by the first view
         self._goal_writer_purge: int | None = None
 
     def save_checkpoint(self) -> None:
         if self.checkpoint is not None:
-            state = {
-                "strategy": self.strategy.state_dict(),
-                "episodes_seen": self.episodes_seen,
-                "goal_recorder": self.goal_recorder.state_dict(),
-            }
+            state = {"strategy": self.strategy.state_dict(), "episodes_seen": self.episodes_seen}
+            if self.goal_recorder is not None:
+                state["goal_recorder"] = self.goal_recorder.state_dict()
             save_atomically(state, self.checkpoint)
 
     def resume(self) -> None:
@@ -84,7 +86,8 @@ class CurriculumService:
         state = load_checkpoint(self.checkpoint)
         self.strategy.load_state_dict(state["strategy"])
         self.episodes_seen = int(state["episodes_seen"])
-        if "goal_recorder" in state:  # checkpoints written before goal views have none
+        # Checkpoints written before goal views, or by a service without a run folder, have none.
+        if self.goal_recorder is not None and "goal_recorder" in state:
             self.goal_recorder.load_state_dict(state["goal_recorder"])
             ends = self.goal_recorder.epoch_ends
             # The images after the checkpoint's last view are the stopped service's: TensorBoard drops them.
@@ -134,7 +137,8 @@ class CurriculumService:
     def take_episode(self, episode: Episode) -> None:
         """One valid training episode, to the strategy and the open epoch's goals."""
         self.strategy.observe_episode(episode)
-        self.goal_recorder.observe_episode(episode)
+        if self.goal_recorder is not None:
+            self.goal_recorder.observe_episode(episode)
         self.episodes_seen += 1
 
     def take_test_result(self, result: TestResult) -> None:
@@ -147,11 +151,11 @@ class CurriculumService:
     def record_goal_view(self, env_steps: int) -> None:
         """Close the open epoch at `env_steps` with the goals published now; with a run folder, write it there."""
         recorder = self.goal_recorder
+        if recorder is None or self.run_dir is None:
+            return
         # A learner resumed from an earlier checkpoint evaluates an epoch again: its images from there on go.
         went_back = bool(recorder.epoch_ends) and env_steps <= recorder.epoch_ends[-1]
         view = recorder.close_epoch(self.strategy.state(), recorder.epoch_for(env_steps), env_steps)
-        if self.run_dir is None:
-            return
         if went_back:
             self.close_goal_writer()
             self._goal_writer_purge = env_steps
@@ -209,7 +213,7 @@ def run_curriculum(
         if resume:
             service.resume()
             log.info("resumed after %d episodes", service.episodes_seen)
-        if run_dir is not None:
+        if service.goal_recorder is not None:
             # What the first goal view needs, now rather than at the first test result, while episodes arrive: the
             # scene's geometry (one env built), matplotlib and TensorBoard's writer (seconds each to import).
             service.goal_recorder.prepare()
