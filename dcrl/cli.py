@@ -236,12 +236,9 @@ def train(
             config = build_config(config_file, as_overrides(given), actors_share_machine=not serial)
     except ConfigError as error:
         raise fail(str(error)) from None
-    if serial:
-        run_serial(config, resume=resume is not None, overwrite=overwrite, progress_interval=progress_interval)
-        return
     try:
         result = api.train(
-            config, serial=False, resume=resume is not None, overwrite=overwrite, progress_interval=progress_interval
+            config, serial=serial, resume=resume is not None, overwrite=overwrite, progress_interval=progress_interval
         )
     except ConfigError as error:
         raise fail(str(error)) from None
@@ -263,19 +260,6 @@ def resumed_config(run_dir: Path, overrides: dict[str, Any]) -> RunConfig:
     data = merge_settings(load_run_config(run_dir).to_dict(), overrides)
     data["run_dir"] = str(run_dir)
     return RunConfig.from_dict(data).resolved()
-
-
-def run_serial(
-    config: RunConfig, resume: bool = False, overwrite: bool = False, progress_interval: float = 2.0
-) -> None:
-    """A serial run in config.run_dir (`dcrl.api.train`); SIGINT or SIGTERM stop it after the current round with a
-    checkpoint, and the command then exits 130, so a queue can tell a stopped run from a finished one (0)."""
-    try:
-        result = api.train(config, serial=True, resume=resume, overwrite=overwrite, progress_interval=progress_interval)
-    except ConfigError as error:
-        raise fail(str(error)) from None
-    if result.stopped:
-        raise typer.Exit(code=130)
 
 
 @app.command()
