@@ -39,6 +39,7 @@ from dcrl.experiment import (
     _ignore_time_limit_warning,
     begin_attempt,
     decide,
+    figure_runs,
     is_finished,
     load_grid,
     lock_holder,
@@ -1170,3 +1171,22 @@ def test_a_distributed_grid_runs_the_embedded_dcrl_train_and_skips_the_finished_
         assert StateFile(grid.state_file).read()[run.name].attempts == 1
     finally:
         kill_locked_runs(grid.out)
+
+
+SHIPPED_GRIDS = sorted((Path(__file__).resolve().parents[1] / "experiments").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED_GRIDS, ids=lambda path: path.name)
+def test_every_shipped_grid_is_valid_and_runs_where_its_header_says(path):
+    """A grid in experiments/ that fails validation would fail a user in its first second; every run's config is
+    built whole, and the runs of this repository's own measurements land under runs/ beside the checkout."""
+    grid = load_grid(path)
+    assert grid.runs and grid.description
+    assert grid.out.resolve().is_relative_to(path.resolve().parents[1])
+    for spec in grid.figures:
+        assert figure_runs(grid, spec), f"{path.name}: figure {spec.name} draws no run"
+
+
+def test_the_shipped_grids_are_found():
+    names = {path.name for path in SHIPPED_GRIDS}
+    assert {"paper-fig3.toml", "fetchpush-paper.toml", "obstacle-paper.toml", "fetchpush-fast-target.toml"} <= names
