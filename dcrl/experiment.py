@@ -52,7 +52,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 
@@ -80,13 +80,30 @@ GRID_KEYS = (
     "figures",
 )
 VARIANT_KEYS = ("settings", "strategies", "tasks", "label")
-FIGURE_KINDS = ("curves", "wall_time", "goals")
+
+
+class FigureKind(enum.StrEnum):
+    """What a [[figures]] entry draws."""
+
+    CURVES = "curves"  # test success against epochs or env steps, a panel per task (the paper's Fig. 3, 4, 5)
+    WALL_TIME = "wall_time"  # wall time per env step against a baseline method (Table I)
+    GOALS = "goals"  # the curriculum's goals over the scene at some epochs (Fig. 6)
+
+
+class XAxis(enum.StrEnum):
+    """A curves figure's x axis."""
+
+    EPOCHS = "epochs"  # the runs' preset's epochs (the paper's: 80,000 env steps)
+    ENV_STEPS = "env_steps"
+
+
+ChoiceT = TypeVar("ChoiceT", bound=enum.StrEnum)
+
 FIGURE_KEYS = {
-    "curves": ("name", "kind", "title", "tasks", "strategies", "variants", "labels", "x"),
-    "wall_time": ("name", "kind", "title", "tasks", "strategies", "variants", "labels", "baseline"),
-    "goals": ("name", "kind", "title", "task", "strategies", "seed", "epochs", "labels"),
+    FigureKind.CURVES: ("name", "kind", "title", "tasks", "strategies", "variants", "labels", "x"),
+    FigureKind.WALL_TIME: ("name", "kind", "title", "tasks", "strategies", "variants", "labels", "baseline"),
+    FigureKind.GOALS: ("name", "kind", "title", "task", "strategies", "seed", "epochs", "labels"),
 }
-X_AXES = ("epochs", "env_steps")
 BASE = "base"
 """The name of the base settings (no variant) in a figure's `variants`."""
 # Settings the grid itself gives each run; in [settings] or a variant's settings they would be overridden anyway.
@@ -135,13 +152,13 @@ class FigureSpec:
     """One [[figures]] entry, validated against the grid (its selections name tasks, strategies, variants of it)."""
 
     name: str
-    kind: str
+    kind: FigureKind
     title: str
     tasks: tuple[str, ...]
     strategies: tuple[str, ...]
     variants: tuple[str, ...]  # BASE for the base settings
     labels: dict[str, str]  # method -> label
-    x: str = "epochs"
+    x: XAxis = XAxis.EPOCHS
     baseline: str | None = None  # wall_time: the method the ratios compare with
     seed: int | None = None  # goals
     epochs: tuple[int, ...] = ()  # goals
@@ -365,9 +382,7 @@ def _figures(data: Any, grid: Grid) -> tuple[FigureSpec, ...]:
         where = f"figures[{index}]"
         if not isinstance(entry, Mapping):
             raise ConfigError(f"{where} must be a table")
-        kind = entry.get("kind")
-        if kind not in FIGURE_KINDS:
-            raise ConfigError(f"{where}.kind = {kind!r}; allowed: {', '.join(FIGURE_KINDS)}")
+        kind = _choice(FigureKind, entry.get("kind"), f"{where}.kind")
         if "name" not in entry:
             raise ConfigError(f"{where}.name is missing; allowed: a file name without suffix (letters, digits, _.+-)")
         name = _text(entry["name"], f"{where}.name")
@@ -387,7 +402,7 @@ def _figures(data: Any, grid: Grid) -> tuple[FigureSpec, ...]:
         for method in labels:
             if method not in methods:
                 raise ConfigError(f"{where}.labels.{method}: not a method of this grid; allowed: {', '.join(methods)}")
-        if kind == "goals":
+        if kind is FigureKind.GOALS:
             if "task" not in entry:
                 raise ConfigError(f"{where}.task is missing; allowed: one of tasks ({', '.join(grid.tasks)})")
             task = _text(entry["task"], f"{where}.task")
@@ -416,14 +431,12 @@ def _figures(data: Any, grid: Grid) -> tuple[FigureSpec, ...]:
             f"{where}.variants",
             f"variants ({BASE} for the base settings)",
         )
-        x = entry.get("x", "epochs")
-        if x not in X_AXES:
-            raise ConfigError(f"{where}.x = {x!r}; allowed: {', '.join(X_AXES)}")
+        x = _choice(XAxis, entry.get("x", XAxis.EPOCHS), f"{where}.x")
         spec = FigureSpec(name, kind, title, tasks, strategies, variants, dict(labels), x=x)
         chosen = figure_methods(grid, spec)
         if not chosen:
             raise ConfigError(f"{where}: its tasks, strategies and variants select no run of the grid")
-        if kind == "wall_time":
+        if kind is FigureKind.WALL_TIME:
             default = "her" if "her" in chosen else None
             baseline = entry.get("baseline", default)
             if baseline is not None and baseline not in chosen:
@@ -463,6 +476,14 @@ def _check_keys(data: Mapping[str, Any], allowed: Sequence[str], where: str) -> 
             raise ConfigError(
                 f"unknown key {name}; allowed{' in ' + where if where else ''}: {', '.join(allowed)}{hint}"
             )
+
+
+def _choice(kind: type[ChoiceT], value: Any, key: str) -> ChoiceT:
+    """`value` as a member of the string enum `kind`; ConfigError naming `key` and the allowed values."""
+    try:
+        return kind(value)
+    except ValueError:
+        raise ConfigError(f"{key} = {value!r}; allowed: {', '.join(kind)}") from None
 
 
 def _text(value: Any, key: str, empty: bool = False) -> str:
@@ -1044,9 +1065,15 @@ class Attempt:
             )
             log.flush()
             assert self.lock.fd is not None
+            from dcrl.services.runtime import PARENT_PID_VARIABLE
+
+            # A run outlives its queue (its lock tells the next queue it is running), so it must not take the queue's
+            # own launcher's pid for its parent: a dcrl train that inherits DCRL_PARENT_PID stops within a second.
+            environment = {key: value for key, value in os.environ.items() if key != PARENT_PID_VARIABLE}
             # Its own session: a Ctrl-C at the terminal reaches the queue alone, which stops each run once, cleanly.
             self.process = subprocess.Popen(
                 self.command,
+                env=environment,
                 stdin=subprocess.DEVNULL,
                 stdout=log,
                 stderr=subprocess.STDOUT,
@@ -1666,9 +1693,8 @@ def draw_curves_figure(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[lis
     if not curves:
         raise FigureError("nothing to draw yet (no selected run has a finished epoch)")
     notes += [describe(curve) for curve in curves]
-    epoch = (
-        preset_epoch_env_steps([Path(folder) for c in curves for folder in c.folders]) if spec.x == "epochs" else None
-    )
+    folders = [Path(folder) for curve in curves for folder in curve.folders]
+    epoch = preset_epoch_env_steps(folders) if spec.x is XAxis.EPOCHS else None
     colors = {grid.label(method, spec.labels): f"C{index % 10}" for index, method in enumerate(methods)}
     figure = draw_curves(curves, spec.title, epoch, task_order=spec.tasks, colors=colors)
     return save_figure(figure, out_dir / spec.name), notes
@@ -1803,7 +1829,7 @@ def draw_goals(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[list[Path],
     return save_figure(figure, out_dir / spec.name), notes
 
 
-DRAWERS = {"curves": draw_curves_figure, "wall_time": draw_wall_time, "goals": draw_goals}
+DRAWERS = {FigureKind.CURVES: draw_curves_figure, FigureKind.WALL_TIME: draw_wall_time, FigureKind.GOALS: draw_goals}
 
 
 # --- the command line -----------------------------------------------------------------------------------------------
