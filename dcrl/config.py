@@ -104,6 +104,12 @@ class ReplayConfig:
     her_k: int = setting(
         4, "HER future ratio k: relabel with probability 1 - 1/(1 + k).", integer_at_least(0, " (0 turns HER off)")
     )
+    actual_goal_fraction: float = setting(
+        0.0,
+        "Share of relabeled goals that are another stored episode's pursued goal, not a future achieved goal "
+        "(spitis/mrl's 'actual'; 0.5 at her_k 4 is its futureactual_2_2). Not the paper's: 0 there.",
+        inclusive(0.0, 1.0),
+    )
 
     @property
     def relabel_probability(self) -> float:

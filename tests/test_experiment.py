@@ -1189,4 +1189,4 @@ def test_every_shipped_grid_is_valid_and_runs_where_its_header_says(path):
 
 def test_the_shipped_grids_are_found():
     names = {path.name for path in SHIPPED_GRIDS}
-    assert {"paper-fig3.toml", "fetchpush-paper.toml", "obstacle-paper.toml", "fetchpush-fast-target.toml"} <= names
+    assert {"paper-fig3.toml", "fetchpush-paper.toml", "obstacle-paper.toml", "fetchpush-fast-learners.toml"} <= names

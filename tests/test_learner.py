@@ -263,6 +263,22 @@ def test_learner_counts_and_batch_composition(reward_fn):
         learner.set_augmentation_goals(np.zeros((4, 2), np.float32))
 
 
+def test_the_learner_draws_actual_goals_by_its_replay_setting_and_its_normalizer_follows_the_mix(reward_fn):
+    """replay.actual_goal_fraction reaches the batches the learner trains on: with her_k 4 and fraction 1 no goal is a
+    future achieved goal; every goal is a stored episode's pursued goal. Its normalizer then sees future goals in
+    the share training gives them (none)."""
+    actual = dataclasses.replace(
+        small_config(strategy=Strategy.HER), replay=ReplayConfig(capacity=50 * 20, actual_goal_fraction=1.0)
+    )
+    learner = filled_learner(actual, reward_fn)
+    stored_goals = learner.buffer.goal[: learner.buffer.episodes_stored]
+    goals = np.concatenate([batch.goal for batch in learner.sample_batches(8)])
+    assert (goals[:, None, :] == stored_goals[None]).all(axis=2).any(axis=1).all()
+    assert len({tuple(goal) for goal in goals}) == len(stored_goals)  # other episodes' too, not only their own
+    assert learner.ddpg.relabel_probability == 0.0
+    assert filled_learner(small_config(strategy=Strategy.HER), reward_fn).ddpg.relabel_probability == pytest.approx(0.8)
+
+
 def test_learner_refuses_to_update_without_data(reward_fn):
     with pytest.raises(RuntimeError, match="add episodes"):
         Learner(small_config(), reward_fn).update()

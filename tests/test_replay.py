@@ -150,6 +150,45 @@ def test_relabel_fraction_is_the_her_probability(reward_fn):
         assert abs(fraction - probability) < 0.015, (probability, fraction)
 
 
+def test_actual_goals_replace_that_share_of_the_future_goals_with_stored_episodes_pursued_goals(reward_fn):
+    """mrl's futureactual_2_2 at her_k 4 and fraction 0.5: 40% future achieved goals, 40% pursued goals of stored
+    episodes drawn as the batch draws them, 20% the transition's own pursued goal; rewards computed for each."""
+    steps = PUSH.max_episode_steps
+    buffer = filled_buffer(PUSH, capacity_episodes=10, episodes=14)  # episodes 0-3 are overwritten
+    n = 40_000
+    batch = sample_her_batch(buffer, n, 0.8, reward_fn, np.random.default_rng(4), actual_fraction=0.5)
+    episode_id, step = check_transitions_are_whole(batch, steps)
+
+    future = batch.goal[:, 2] == 0.0
+    pursued = batch.goal[:, 2] == 1.0
+    assert (future | pursued).all()
+    np.testing.assert_array_equal(batch.goal[future, 0], episode_id[future])  # future goals stay in the episode
+    assert (batch.goal[future, 1] >= step[future] + 1).all()
+    np.testing.assert_array_equal(batch.goal[pursued, 1], -1.0)  # a pursued goal, whole
+    assert set(batch.goal[pursued, 0].tolist()) == set(range(4, 14))  # only stored episodes' goals
+    other = pursued & (batch.goal[:, 0] != episode_id)
+    # Shares: future 0.8 x 0.5; another episode's goal 0.8 x 0.5 x 9/10 (the drawn row may be of the same episode).
+    # Binomial standard deviations are under 0.0025 at n = 40,000: 0.012 is about five of them.
+    assert abs(future.mean() - 0.4) < 0.012 and abs(other.mean() - 0.36) < 0.012, (future.mean(), other.mean())
+    assert abs(np.mean(batch.goal[other, 0] == 13.0) - 0.1) < 0.012  # stored episodes are drawn uniformly
+
+    next_achieved = np.stack([episode_id, step + 1, np.zeros_like(step)], axis=1)
+    np.testing.assert_array_equal(batch.reward, reward_fn(next_achieved, batch.goal))
+    assert (batch.reward[other] == -1.0).all()  # another episode's goal is never where this one ends
+
+
+def test_actual_fraction_zero_draws_the_batches_it_drew_before_and_one_takes_every_relabeled_goal(reward_fn):
+    buffer = filled_buffer(PUSH, capacity_episodes=6, episodes=6)
+    plain = sample_her_batch(buffer, 5000, 0.8, reward_fn, np.random.default_rng(5))
+    zero = sample_her_batch(buffer, 5000, 0.8, reward_fn, np.random.default_rng(5), actual_fraction=0.0)
+    np.testing.assert_array_equal(plain.goal, zero.goal)
+    every = sample_her_batch(buffer, 5000, 0.8, reward_fn, np.random.default_rng(5), actual_fraction=1.0)
+    np.testing.assert_array_equal(every.observation, plain.observation)  # same transitions: the draw comes after
+    relabeled = plain.goal[:, 2] == 0.0
+    assert (every.goal[:, 2] == 1.0).all()  # no future goal is left
+    np.testing.assert_array_equal(every.goal[~relabeled], plain.goal[~relabeled])
+
+
 def test_wrap_around_keeps_episodes_whole(reward_fn):
     buffer = filled_buffer(PUSH, capacity_episodes=3, episodes=8)
     batch = sample_her_batch(buffer, 3000, 0.8, reward_fn, np.random.default_rng(2))

@@ -46,7 +46,11 @@ class Learner:
             self.task,
             self.config.ddpg,
             self.config.seed,
-            relabel_probability=self.config.replay.relabel_probability,
+            # The normalizer's goals follow the training mix: future goals in the share that training gives them,
+            # the episode's own pursued goal for the rest ("actual" goals are other episodes' pursued goals, drawn
+            # from the same distribution as this one's under HER).
+            relabel_probability=self.config.replay.relabel_probability
+            * (1.0 - self.config.replay.actual_goal_fraction),
             device=self.config.device,
         )
         self.rng = seeding.learner_rng(self.config.seed)
@@ -140,6 +144,7 @@ class Learner:
                 self.reward_fn,
                 self.rng,
                 probability,
+                actual_fraction=self.config.replay.actual_goal_fraction,
             )
         return sample_training_chunk(
             self.buffer,
@@ -151,6 +156,7 @@ class Learner:
             self.reward_fn,
             self.rng,
             probability,
+            actual_fraction=self.config.replay.actual_goal_fraction,
         )
 
     def sample_batch(self) -> TransitionBatch:

@@ -88,11 +88,17 @@ def her_future_goals(
     step: np.ndarray,
     relabel_probability: float,
     rng: np.random.Generator,
+    actual_fraction: float = 0.0,
 ) -> np.ndarray:
     """Goals for transitions (episode, step): each is relabeled with probability p by a future achieved goal.
 
     achieved_goal is (E, T + 1, G) and pursued_goal (E, G); a relabeled goal is achieved_goal[episode, t'] with t'
     uniform in {step + 1, ..., T} (see the module docstring), the others keep the episode's pursued goal.
+
+    `actual_fraction` of the relabeled rows (spitis/mrl's "actual" goals) get instead the pursued goal of another
+    row's episode of the same draw: a stored episode drawn as the draw draws them (uniformly, or by MEP's
+    priorities), without needing to know how many are stored. At 0 no extra random number is drawn, so the stream,
+    and every run made before the setting existed, is unchanged.
     """
     rows_per_episode = achieved_goal.shape[1]
     goal = pursued_goal.take(episode, axis=0)  # take copies, so the buffer is never written
@@ -101,6 +107,10 @@ def her_future_goals(
     # Flat row indices into a (E * (T + 1), G) view: `take` on one axis is ~3x faster than 2-D fancy indexing.
     future_row = episode[relabel] * rows_per_episode + future_step
     goal[relabel] = achieved_goal.reshape(-1, achieved_goal.shape[2]).take(future_row, axis=0)
+    if actual_fraction > 0.0:
+        actual = relabel & (rng.random(episode.shape[0]) < actual_fraction)
+        other_row = rng.integers(0, episode.shape[0], size=int(np.count_nonzero(actual)))
+        goal[actual] = pursued_goal.take(episode.take(other_row), axis=0)
     return goal
 
 
@@ -136,10 +146,12 @@ def sample_her_batch(
     relabel_probability: float,
     reward_fn: RewardFunction,
     rng: np.random.Generator,
+    actual_fraction: float = 0.0,
 ) -> TransitionBatch:
-    """batch_size uniform transitions, HER "future"-relabeled with probability relabel_probability (0.8 for k=4)."""
+    """batch_size uniform transitions, HER "future"-relabeled with probability relabel_probability (0.8 for k=4)
+    (`her_future_goals` for `actual_fraction`)."""
     episode, step = sample_transition_indices(buffer, batch_size, rng)
-    goal = her_future_goals(buffer.achieved_goal, buffer.goal, episode, step, relabel_probability, rng)
+    goal = her_future_goals(buffer.achieved_goal, buffer.goal, episode, step, relabel_probability, rng, actual_fraction)
     return gather_transitions(buffer, episode, step, goal, reward_fn)
 
 
@@ -170,6 +182,7 @@ def sample_training_batches(
     augmented: int,
     reward_fn: RewardFunction,
     rng: np.random.Generator,
+    actual_fraction: float = 0.0,
 ) -> list[TransitionBatch]:
     """`batches` training batches, each batch_size HER transitions followed by `augmented` augmented ones.
 
@@ -180,7 +193,15 @@ def sample_training_batches(
     The batches are views into one chunk of memory, the one `sample_training_chunk` returns.
     """
     chunk = sample_training_chunk(
-        buffer, batches, batch_size, relabel_probability, augmentation_goals, augmented, reward_fn, rng
+        buffer,
+        batches,
+        batch_size,
+        relabel_probability,
+        augmentation_goals,
+        augmented,
+        reward_fn,
+        rng,
+        actual_fraction=actual_fraction,
     )
     return chunk.split(batch_size + augmented)
 
@@ -195,6 +216,7 @@ def sample_training_chunk(
     reward_fn: RewardFunction,
     rng: np.random.Generator,
     episode_probability: np.ndarray | None = None,
+    actual_fraction: float = 0.0,
 ) -> TransitionBatch:
     """The batches of `sample_training_batches` as one batch of batches * (batch_size + augmented) rows, in order.
 
@@ -208,7 +230,9 @@ def sample_training_chunk(
     goal = np.empty((batches, per_batch, buffer.goal.shape[1]), dtype=np.float32)
     her_episode = episode.reshape(batches, per_batch)[:, :batch_size].ravel()
     her_step = step.reshape(batches, per_batch)[:, :batch_size].ravel()
-    her_goal = her_future_goals(buffer.achieved_goal, buffer.goal, her_episode, her_step, relabel_probability, rng)
+    her_goal = her_future_goals(
+        buffer.achieved_goal, buffer.goal, her_episode, her_step, relabel_probability, rng, actual_fraction
+    )
     goal[:, :batch_size] = her_goal.reshape(batches, batch_size, -1)
     if augmented > 0:
         goal[:, batch_size:] = augmentation_goals.take(
@@ -227,6 +251,7 @@ def sample_selected_chunk(
     reward_fn: RewardFunction,
     rng: np.random.Generator,
     episode_probability: np.ndarray | None = None,
+    actual_fraction: float = 0.0,
 ) -> TransitionBatch:
     """CHER's batches: each batch_size transitions selected from HER-relabeled candidates, one chunk, in order.
 
@@ -240,7 +265,7 @@ def sample_selected_chunk(
     candidates = selection.candidates_per_group
     groups = batches * groups_per_batch
     episode, step = sample_transition_indices(buffer, groups * candidates, rng, episode_probability)
-    goal = her_future_goals(buffer.achieved_goal, buffer.goal, episode, step, relabel_probability, rng)
+    goal = her_future_goals(buffer.achieved_goal, buffer.goal, episode, step, relabel_probability, rng, actual_fraction)
     # The achieved goal of each candidate's own state (row t), which CHER's proximity term measures against.
     achieved = buffer.achieved_goal_rows.take(episode * (buffer.steps_per_episode + 1) + step, axis=0)
     goal_dim = goal.shape[1]
