@@ -102,8 +102,9 @@ def train(
     after its current round with a checkpoint, and `TrainResult.stopped` says so; a second one stops it at once.
 
     Raises `ConfigError` (a ValueError) with the message `dcrl train` prints for a bad setting, a folder that holds
-    a run, or a resume that cannot be, before anything trains; `TrainingError` when a service of a distributed run
-    stopped for good.
+    a run, a folder that another living process is training (`dcrl.runs.RunFolderBusyError`: each run holds an
+    flock on its folder's run.lock while it writes it), or a resume that cannot be, before anything trains;
+    `TrainingError` when a service of a distributed run stopped for good.
     """
     from dcrl.runs import default_run_dir
 
@@ -121,9 +122,12 @@ def train(
         config = dataclasses.replace(config, run_dir=default_run_dir(config))
     assert config.run_dir is not None
     out = sys.stdout if progress else None
-    if serial:
-        return _train_serial(config, config.run_dir, resume, overwrite, out, progress_interval)
-    return _train_distributed(config, config.run_dir, resume, overwrite, out, progress_interval)
+    from dcrl.runs import holding_run_folder
+
+    with holding_run_folder(config.run_dir):  # one writer per run folder: a second train of it is refused
+        if serial:
+            return _train_serial(config, config.run_dir, resume, overwrite, out, progress_interval)
+        return _train_distributed(config, config.run_dir, resume, overwrite, out, progress_interval)
 
 
 def checked_resume_config(config: RunConfig, run_dir: Path) -> RunConfig:

@@ -15,7 +15,9 @@ Three rules make the queue safe to stop, restart and run twice:
 - **One process per run.** A run is started only under an exclusive `flock` on `<out>/locks/<run>.lock`, and the
   `dcrl train` process inherits the locked descriptor: the lock is held exactly as long as the run's process lives
   (even if the queue that started it is killed) and the kernel drops it when that process dies, so a lock is never
-  stale. `status` tells running from stopped by trying the lock; a second queue skips a locked run.
+  stale. `status` tells running from stopped by trying the lock; a second queue skips a locked run. Every `dcrl
+  train` also holds its own folder's run.lock (`dcrl.runs.holding_run_folder`), so a run started outside the grid
+  shows as running and is skipped too.
 - **Stopping is not failing.** SIGINT or SIGTERM to the queue sends SIGTERM to every run it started (each writes a
   checkpoint after its current round and stops), waits for them and exits 130 with the command that continues. A run
   that exits after a signal is *interrupted*; any other non-zero exit is *failed*, recorded, and retried the next time
@@ -60,6 +62,7 @@ from dcrl.api import RESUME_MAY_DIFFER
 from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
 from dcrl.presets import DEFAULT_PRESET, merge_settings
+from dcrl.runs import RUN_LOCK, lock_holder, take_flock
 
 if TYPE_CHECKING:
     from dcrl.plots import Run
@@ -747,18 +750,9 @@ class RunLock:
         """Take the lock, or False when another process holds it."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        # A `status` beside the queue probes the lock with a shared one for microseconds: try for a moment before
-        # deciding that another process runs this run (which holds it for hours).
-        deadline = time.monotonic() + 0.2
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    os.close(fd)
-                    return False
-                time.sleep(0.01)
+        if not take_flock(fd):
+            os.close(fd)
+            return False
         self.fd = fd
         self.describe(None)
         return True
@@ -777,24 +771,19 @@ class RunLock:
             self.fd = None
 
 
-def lock_holder(path: Path) -> dict[str, Any] | None:
-    """Who holds the run lock `path` (what it wrote), or None when no process holds it."""
-    if not path.is_file():
-        return None
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            try:
-                holder = json.loads(path.read_text() or "{}")
-            except json.JSONDecodeError:
-                holder = {}
-            return holder if isinstance(holder, dict) else {}
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return None
-    finally:
-        os.close(fd)
+def run_holder(grid: Grid, run: GridRun) -> dict[str, Any] | None:
+    """Who runs `run` now: the holder of its grid lock (a queue's run), else of its folder's own lock (a `dcrl
+    train` started outside this grid, marked `outside`), else None."""
+    holder = lock_holder(lock_path(grid.out, run.name))
+    if holder is not None:
+        return holder
+    outside = lock_holder(run.folder / RUN_LOCK)
+    return None if outside is None else {**outside, "outside": True}
+
+
+def _holder_text(holder: Mapping[str, Any]) -> str:
+    where = f"pid {holder.get('pid')} on {holder.get('host')}"
+    return f"{where}, outside this grid" if holder.get("outside") else where
 
 
 def lock_path(out: Path, name: str) -> Path:
@@ -1122,6 +1111,10 @@ def begin_attempt(ticket: Ticket) -> Attempt | Skipped:
     try:
         config = ticket.run_config
         folder = Path(ticket.folder)
+        outside = lock_holder(folder / RUN_LOCK)
+        if outside is not None:  # a dcrl train started by hand (or by another grid) writes this folder now
+            lock.release()
+            return Skipped(ticket.name, f"running outside this grid ({_holder_text(outside)})", True)
         decision = decide(read_progress(folder), config, ticket.serial, folder)
         if decision.action is Action.SKIP:
             lock.release()
@@ -1228,9 +1221,9 @@ def plan(grid: Grid, runs: Sequence[GridRun]) -> list[tuple[GridRun, Decision | 
     planned: list[tuple[GridRun, Decision | Skipped]] = []
     for run in runs:
         decision = decide(read_progress(run.folder), run.config, grid.serial, run.folder)
-        holder = lock_holder(lock_path(grid.out, run.name))
+        holder = run_holder(grid, run)
         if holder is not None and decision.action is not Action.SKIP:
-            planned.append((run, Skipped(run.name, f"running (pid {holder.get('pid')} on {holder.get('host')})", True)))
+            planned.append((run, Skipped(run.name, f"running ({_holder_text(holder)})", True)))
         else:
             planned.append((run, decision))
     return planned
@@ -1393,10 +1386,10 @@ def _start(
     elsewhere: list[str],
 ) -> _Launched | None:
     if submitit_executor is not None:
-        holder = lock_holder(lock_path(grid.out, run.name))
+        holder = run_holder(grid, run)
         if holder is not None:
             elsewhere.append(run.name)
-            say(f"skip    {run.name}: running elsewhere (pid {holder.get('pid')} on {holder.get('host')})")
+            say(f"skip    {run.name}: running elsewhere ({_holder_text(holder)})")
             return None
         if is_finished(read_progress(run.folder), run.config):
             return None
@@ -1448,7 +1441,8 @@ def _summary(
         log = record.log if record is not None and record.log is not None else grid.out / "logs" / name
         typer.echo(f"  failed: {name}: {why}; log {shown(log)}")
     if elsewhere:
-        typer.echo(f"  running in another queue, not started here: {', '.join(elsewhere)}")
+        names = ", ".join(elsewhere)
+        typer.echo(f"  running elsewhere (another queue, or a dcrl train outside this grid), not started here: {names}")
     again = f"dcrl experiment run {shlex.quote(str(grid.path))}"
     if interrupted:
         typer.echo(f"interrupted: every stopped run keeps its checkpoint; continue with: {again}")
@@ -1479,7 +1473,7 @@ def submit_slurm(grid: Grid, runs: Sequence[GridRun], wait: bool) -> int:
         decision = decide(progress, run.config, grid.serial, run.folder)
         if decision.action is Action.SKIP:
             continue
-        if lock_holder(lock_path(grid.out, run.name)) is not None:
+        if run_holder(grid, run) is not None:
             typer.echo(f"skip    {run.name}: running")
             continue
         record = records.get(run.name)
@@ -1561,7 +1555,7 @@ def run_state(
     if finished:
         return RunState.FINISHED, ""
     if holder is not None:
-        return RunState.RUNNING, f"pid {holder.get('pid')} on {holder.get('host')}"
+        return RunState.RUNNING, _holder_text(holder)
     if record is not None and record.outcome is Outcome.FAILED:
         return RunState.FAILED, f"{_failure(record)}; log {record.log or ''}"
     if progress.epochs or progress.serial_checkpoint or progress.learner_checkpoint:
@@ -1581,9 +1575,7 @@ def _failure(record: StateRecord | None) -> str:
 def status_of(grid: Grid, run: GridRun, records: Mapping[str, StateRecord] | None = None) -> RunStatus:
     progress = read_progress(run.folder)
     record = (records if records is not None else StateFile(grid.state_file).read()).get(run.name)
-    state, note = run_state(
-        progress, is_finished(progress, run.config), lock_holder(lock_path(grid.out, run.name)), record
-    )
+    state, note = run_state(progress, is_finished(progress, run.config), run_holder(grid, run), record)
     return RunStatus(run, state, progress, note, 0 if record is None else record.attempts)
 
 

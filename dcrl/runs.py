@@ -19,12 +19,14 @@ stop: `resume.pt` of a serial run, `learner-resume.pt` and `curriculum-resume.pt
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import json
 import os
 import time
-from collections.abc import Collection
+from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -337,6 +339,71 @@ def check_new_run_folder(path: Path, overwrite: bool) -> None:
             "or choose another --run-dir"
         )
     _clear_run(path)
+
+
+RUN_LOCK = "run.lock"
+"""The file in a run folder that `dcrl train` holds an exclusive flock on while it writes the folder."""
+
+
+class RunFolderBusyError(ConfigError):
+    """A run was pointed at a folder that another living process is writing."""
+
+
+def take_flock(fd: int, patience: float = 0.2) -> bool:
+    """An exclusive flock on `fd`, or False when another process still holds one after `patience` seconds.
+
+    The patience is for probes: `lock_holder` (a `dcrl experiment status`) holds a shared lock for microseconds,
+    which must not pass for a process that writes the run (and holds it for hours)."""
+    deadline = time.monotonic() + patience
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+
+
+def lock_holder(path: Path) -> dict[str, Any] | None:
+    """Who holds the lock file `path` (what it wrote there), or None when no process holds it."""
+    if not path.is_file():
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                holder = json.loads(path.read_text() or "{}")
+            except json.JSONDecodeError:
+                holder = {}
+            return holder if isinstance(holder, dict) else {}
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def holding_run_folder(path: Path) -> Iterator[None]:
+    """Hold the run folder `path` for this process while the block runs: a second `dcrl train` (a resume started
+    twice, two grids with one folder) would interleave its checkpoints and metrics with this one's, so it is refused
+    with RunFolderBusyError naming the holder. The lock goes with the process, however it ends (flock)."""
+    path.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path / RUN_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if not take_flock(fd):
+            holder = lock_holder(path / RUN_LOCK) or {}
+            raise RunFolderBusyError(
+                f"{path} is being written by another run (pid {holder.get('pid')} on {holder.get('host')}): wait for "
+                "it to end, or stop it (Ctrl-C or SIGTERM keeps its checkpoint) and continue it with --resume"
+            )
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": os.uname().nodename, "since": time.time()}).encode(), 0)
+        yield
+    finally:
+        os.close(fd)
 
 
 def _read_rows(path: Path) -> list[dict[str, str]]:

@@ -1190,3 +1190,21 @@ def test_every_shipped_grid_is_valid_and_runs_where_its_header_says(path):
 def test_the_shipped_grids_are_found():
     names = {path.name for path in SHIPPED_GRIDS}
     assert {"paper-fig3.toml", "fetchpush-paper.toml", "obstacle-paper.toml", "fetchpush-fast-learners.toml"} <= names
+
+
+def test_a_run_trained_outside_the_grid_shows_as_running_and_the_queue_leaves_it_alone(tmp_path):
+    """A `dcrl train --resume` started by hand holds its folder's run.lock: `status` says it runs (outside this
+    grid) rather than "interrupted", and the queue skips it rather than start a second writer of the folder."""
+    from dcrl.runs import holding_run_folder
+
+    grid_file = one_run_grid(tmp_path, budget=200)
+    grid = load_grid(grid_file)
+    (run,) = grid.runs
+    with holding_run_folder(run.folder):
+        state = status_rows(invoke("status", grid_file).output)[run.name]
+        assert state[1] == "running" and f"pid {os.getpid()}" in " ".join(state), state
+        result = invoke("run", grid_file)
+        assert result.exit_code == 0, result.output
+        assert f"skip    {run.name}: running outside this grid (pid {os.getpid()} on " in result.output
+        assert not (run.folder / "metrics.csv").exists()
+    assert status_rows(invoke("status", grid_file).output)[run.name][1] == "pending"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -241,3 +242,39 @@ def test_a_metrics_row_cut_by_a_crash_mid_write_is_no_epoch_and_goes_on_resume(t
     folder.close()
     assert [row["env_steps"] for row in read_metrics(tmp_path)] == [100, 200]
     assert read_metrics(tmp_path / "nowhere") == []
+
+
+def test_a_run_folder_has_one_writer_and_the_lock_goes_with_its_process(processes, tmp_path):
+    """Two `dcrl train` of one folder (a resume started twice) would interleave checkpoints and metrics: the second
+    is refused naming the first's pid, and a killed holder leaves nothing behind that refuses the next."""
+    import signal
+    import sys
+
+    from dcrl.runs import RUN_LOCK, RunFolderBusyError, holding_run_folder, lock_holder
+
+    run = tmp_path / "run"
+    with holding_run_folder(run):
+        assert lock_holder(run / RUN_LOCK)["pid"] == os.getpid()
+        busy = rf"being written by another run \(pid {os.getpid()} on "
+        with pytest.raises(RunFolderBusyError, match=busy), holding_run_folder(run):
+            pass
+    assert lock_holder(run / RUN_LOCK) is None
+    with holding_run_folder(run):  # free again once the block is left
+        pass
+
+    holder = processes.start(
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; from dcrl.runs import holding_run_folder\n"
+         f"with holding_run_folder(Path({str(run)!r})):\n    print('held', flush=True); time.sleep(600)"],
+        log=tmp_path / "holder.log",
+    )  # fmt: skip
+    wait_until("the other process to hold the folder", lambda: lock_holder(run / RUN_LOCK) is not None, 120)
+    assert lock_holder(run / RUN_LOCK)["pid"] == holder.pid
+    refused = CliRunner().invoke(app, ["train", "--serial", "--env", "FetchReach-v4", "--steps", "100",
+                                       "--run-dir", str(run)])  # fmt: skip
+    assert refused.exit_code == 2 and f"pid {holder.pid}" in refused.output, refused.output
+    assert not (run / "metrics.csv").exists()  # refused before it wrote anything
+    holder.send_signal(signal.SIGKILL)
+    holder.wait(timeout=60)
+    assert lock_holder(run / RUN_LOCK) is None  # the kernel let go with the process
+    with holding_run_folder(run):
+        pass
