@@ -1,15 +1,20 @@
-"""Wall time and env steps to a target test success, serial against distributed, one run each on the same seed.
+"""Wall time and env steps to a target test success, serial and/or distributed, one run each on the same seed.
 
-Both runs use the same resolved config (same seed, same samples-per-insert ratio, same epochs); each stops at the
-first epoch whose test success reaches `--target` or at `--steps`. The distributed run is the embedded default
-(`dcrl train`: curriculum, learner and the actors as processes over loopback Zenoh).
+The runs use the same resolved config (same seed, same samples-per-insert ratio, same epochs), built as `dcrl
+train` builds it: the defaults, `--preset`, the settings file `--config` (a partial config.json, TOML or JSON), then
+the flags here; each stops at the first epoch whose test success reaches `--target` or at `--steps`. The
+distributed run is the embedded `dcrl train` (curriculum, learner and the actors as processes over loopback Zenoh).
+Run it with nothing else on the machine when its minutes are the point.
 
     python benchmarks/time_to_success.py --env FetchPush-v4 --target 0.9 --steps 300000
+    python benchmarks/time_to_success.py --env FetchPush-v4 --preset paper --config benchmarks/configs/target1.toml \\
+        --modes distributed --n-actors 1 --torch-threads 1 --steps 1000000 --eval-every 20000 --eval-episodes 40
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -26,6 +31,12 @@ def first_reaching(rows: list[dict[str, float]], target: float) -> dict[str, flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="FetchPush-v4")
+    parser.add_argument("--strategy", default="her")
+    parser.add_argument("--preset", default=None, help="a preset of dcrl/presets (default: dcrl train's)")
+    parser.add_argument("--config", type=Path, default=None, help="a settings file, as dcrl train --config")
+    parser.add_argument("--modes", nargs="+", choices=("serial", "distributed"), default=["serial", "distributed"])
+    parser.add_argument("--n-actors", type=int, default=None)
+    parser.add_argument("--torch-threads", type=int, default=None)
     parser.add_argument("--target", type=float, default=0.9)
     parser.add_argument("--steps", type=int, default=300_000)
     parser.add_argument("--eval-every", type=int, default=2000)
@@ -33,41 +44,48 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/time_to_success"))
     args = parser.parse_args()
-    config = build_config(
-        None,
-        {
-            "env_id": args.env,
-            "seed": args.seed,
-            "schedule": {
-                "total_env_steps": args.steps,
-                "eval_every_env_steps": args.eval_every,
-                "eval_episodes": args.eval_episodes,
-                "stop_at_test_success": args.target,
-            },
+    settings = {
+        "env_id": args.env,
+        "seed": args.seed,
+        "torch_threads": args.torch_threads,
+        "actor": {"n_actors": args.n_actors},
+        "curriculum": {"strategy": args.strategy},
+        "schedule": {
+            "total_env_steps": args.steps,
+            "eval_every_env_steps": args.eval_every,
+            "eval_episodes": args.eval_episodes,
+            "stop_at_test_success": args.target,
         },
-    )
+    }
+    config = build_config(args.config, settings, preset=args.preset, actors_share_machine="serial" not in args.modes)
     name = args.env.replace("/", "_")
-    serial_folder = args.out / f"{name}-serial"
-    run = RunFolder(serial_folder, config)
-    trainer = SerialTrainer(config, run)
-    started = time.perf_counter()
-    trainer.run()
-    serial_seconds = time.perf_counter() - started
-    trainer.close()
-    run.close()
+    print(f"load at the start {os.getloadavg()}", flush=True)
+    folders = {}
+    for mode in args.modes:
+        folder = args.out / f"{name}-{args.strategy}-{mode}"
+        folders[mode] = folder
+        started = time.perf_counter()
+        if mode == "serial":
+            run = RunFolder(folder, config, overwrite=True)
+            trainer = SerialTrainer(config, run)
+            trainer.run()
+            trainer.close()
+            run.close()
+        else:
+            run_local(config, folder, overwrite=True)
+        print(f"({mode} run took {time.perf_counter() - started:.1f} s in all)", flush=True)
 
-    distributed_folder = args.out / f"{name}-distributed"
-    run_local(config, distributed_folder)
-
-    print(f"{args.env}, seed {args.seed}, target test success {args.target} ({args.eval_episodes} test episodes)")
-    print(f"{'mode':<12} {'env steps':>10} {'wall s':>8}")
-    for mode, folder in (("serial", serial_folder), ("distributed", distributed_folder)):
+    print(f"{args.env}, {args.strategy}, preset {config.preset}, seed {args.seed}, target test success {args.target} "
+          f"({args.eval_episodes} test episodes every {args.eval_every:,d} env steps)")  # fmt: skip
+    print(f"{'mode':<12} {'env steps':>10} {'wall s':>8} {'wall min':>8}")
+    for mode, folder in folders.items():
         reached = first_reaching(read_metrics(folder), args.target)
         if reached is None:
             print(f"{mode:<12} {'not within':>10} {args.steps:,d} env steps")
         else:
-            print(f"{mode:<12} {int(reached['env_steps']):>10,d} {reached['wall_seconds']:>8.1f}")
-    print(f"(serial run took {serial_seconds:.1f} s in all)")
+            seconds = reached["wall_seconds"]
+            print(f"{mode:<12} {int(reached['env_steps']):>10,d} {seconds:>8.1f} {seconds / 60:>8.1f}")
+    print(f"load at the end {os.getloadavg()}")
 
 
 if __name__ == "__main__":

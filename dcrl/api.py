@@ -122,12 +122,9 @@ def train(
         config = dataclasses.replace(config, run_dir=default_run_dir(config))
     assert config.run_dir is not None
     out = sys.stdout if progress else None
-    from dcrl.runs import holding_run_folder
-
-    with holding_run_folder(config.run_dir):  # one writer per run folder: a second train of it is refused
-        if serial:
-            return _train_serial(config, config.run_dir, resume, overwrite, out, progress_interval)
-        return _train_distributed(config, config.run_dir, resume, overwrite, out, progress_interval)
+    if serial:
+        return _train_serial(config, config.run_dir, resume, overwrite, out, progress_interval)
+    return _train_distributed(config, config.run_dir, resume, overwrite, out, progress_interval)
 
 
 def checked_resume_config(config: RunConfig, run_dir: Path) -> RunConfig:
@@ -185,6 +182,15 @@ def _echo(out: TextIO | None, text: str, error: bool = False) -> None:
 
 
 def _train_serial(
+    config: RunConfig, path: Path, resume: bool, overwrite: bool, out: TextIO | None, interval: float
+) -> TrainResult:
+    from dcrl.runs import holding_run_folder
+
+    with holding_run_folder(path):  # one writer per run folder: a second train of it is refused
+        return _train_serial_holding(config, path, resume, overwrite, out, interval)
+
+
+def _train_serial_holding(
     config: RunConfig, path: Path, resume: bool, overwrite: bool, out: TextIO | None, interval: float
 ) -> TrainResult:
     from dcrl.progress import SERIAL_COLUMNS, ProgressTable, SerialProgress

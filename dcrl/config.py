@@ -442,6 +442,11 @@ class RunConfig:
                 f"cher.picks_per_group = {self.cher.picks_per_group}; allowed: fewer than cher.candidates_per_group "
                 f"= {self.cher.candidates_per_group} (CHER selects among its candidates)"
             )
+        if self.replay.actual_goal_fraction > 0 and self.replay.her_k == 0:
+            raise ConfigError(
+                f"replay.actual_goal_fraction = {self.replay.actual_goal_fraction} with replay.her_k = 0: no goal is "
+                "relabeled, so none would be an actual goal; allowed: her_k >= 1, or actual_goal_fraction = 0"
+            )
         radius = self.curriculum.augmentation_radius
         if not 0.0 <= radius <= spec.distance_threshold:
             raise ConfigError(

@@ -1114,7 +1114,7 @@ def begin_attempt(ticket: Ticket) -> Attempt | Skipped:
         outside = lock_holder(folder / RUN_LOCK)
         if outside is not None:  # a dcrl train started by hand (or by another grid) writes this folder now
             lock.release()
-            return Skipped(ticket.name, f"running outside this grid ({_holder_text(outside)})", True)
+            return Skipped(ticket.name, f"running ({_holder_text({**outside, 'outside': True})})", True)
         decision = decide(read_progress(folder), config, ticket.serial, folder)
         if decision.action is Action.SKIP:
             lock.release()

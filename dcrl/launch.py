@@ -37,7 +37,7 @@ from dcrl.progress import (
 )
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
-from dcrl.runs import LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir
+from dcrl.runs import LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir, holding_run_folder
 from dcrl.services.runtime import PARENT_PID_VARIABLE, Inbox, ServiceRuntime
 from dcrl.supervisor import RestartPolicy, Supervisor, command_starter
 
@@ -132,9 +132,19 @@ class LocalRun:
     """The services of one embedded run, under the supervisor: a crashed service is restarted with backoff, the
     learner and the curriculum from their latest checkpoints, the actor group with fresh actor ids."""
 
-    def __init__(self, config: RunConfig, path: Path, log_level: str = "info", restart: bool = True) -> None:
+    def __init__(
+        self,
+        config: RunConfig,
+        path: Path,
+        log_level: str = "info",
+        restart: bool = True,
+        folder_lock: int | None = None,
+    ) -> None:
         self.config = config
         self.path = path
+        # The run folder's lock (`holding_run_folder`), inherited by every service: a learner still writing its
+        # checkpoint after the launcher died keeps the folder held.
+        self.folder_lock = folder_lock
         self.run = run_name_for(path)
         self.port = free_loopback_port()
         self.log_level = log_level
@@ -192,7 +202,9 @@ class LocalRun:
         }
         for name, command in commands.items():
             first_start = "resumed" if resume else "started"
-            self.supervisor.add(name, command_starter(command, environment, logs / f"{name}.log", first_start))
+            inherited = () if self.folder_lock is None else (self.folder_lock,)
+            starter = command_starter(command, environment, logs / f"{name}.log", first_start, pass_fds=inherited)
+            self.supervisor.add(name, starter)
         self.supervisor.start_all()
 
     def pids(self) -> dict[str, int]:
@@ -223,21 +235,26 @@ def run_local(
     from dcrl.api import LAUNCHER_LOG, record_logs
 
     path = path or config.run_dir or default_run_dir(config)
-    if resume:
-        if not (path / "checkpoints" / LEARNER_CHECKPOINT).is_file():
-            raise ConfigError(f"--resume: {path} has no {LEARNER_CHECKPOINT} (was it a --serial run?)")
-    else:
-        check_new_run_folder(path, overwrite)  # before the log opens: --overwrite clears logs/
-    with record_logs(path / "logs" / LAUNCHER_LOG):
-        return _run_local(config, path, progress_interval, resume, out if out is not None else sys.stdout)
+    # One writer per run folder; the services get the lock's descriptor, so it lasts as long as the last of them.
+    with holding_run_folder(path) as folder_lock:
+        if resume:
+            if not (path / "checkpoints" / LEARNER_CHECKPOINT).is_file():
+                raise ConfigError(f"--resume: {path} has no {LEARNER_CHECKPOINT} (was it a --serial run?)")
+        else:
+            check_new_run_folder(path, overwrite)  # before the log opens: --overwrite clears logs/
+        with record_logs(path / "logs" / LAUNCHER_LOG):
+            shown = out if out is not None else sys.stdout
+            return _run_local(config, path, progress_interval, resume, shown, folder_lock)
 
 
-def _run_local(config: RunConfig, path: Path, progress_interval: float, resume: bool, out: TextIO) -> int:
+def _run_local(
+    config: RunConfig, path: Path, progress_interval: float, resume: bool, out: TextIO, folder_lock: int
+) -> int:
     def say(text: str) -> None:
         log.info("%s", text)
         print(text, file=out, flush=True)
 
-    local = LocalRun(config, path)
+    local = LocalRun(config, path, folder_lock=folder_lock)
     say(
         f"run {local.run}: {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}, "
         f"{config.actor.n_actors} actors, loopback port {local.port}; folder {path}"

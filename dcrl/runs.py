@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import fcntl
 import io
 import json
 import os
+import socket
 import time
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field, fields
@@ -354,6 +354,8 @@ def take_flock(fd: int, patience: float = 0.2) -> bool:
 
     The patience is for probes: `lock_holder` (a `dcrl experiment status`) holds a shared lock for microseconds,
     which must not pass for a process that writes the run (and holds it for hours)."""
+    import fcntl  # POSIX only: imported where a lock is taken, so the rest of dcrl.runs imports everywhere
+
     deadline = time.monotonic() + patience
     while True:
         try:
@@ -367,6 +369,8 @@ def take_flock(fd: int, patience: float = 0.2) -> bool:
 
 def lock_holder(path: Path) -> dict[str, Any] | None:
     """Who holds the lock file `path` (what it wrote there), or None when no process holds it."""
+    import fcntl
+
     if not path.is_file():
         return None
     fd = os.open(path, os.O_RDONLY)
@@ -386,23 +390,34 @@ def lock_holder(path: Path) -> dict[str, Any] | None:
 
 
 @contextlib.contextmanager
-def holding_run_folder(path: Path) -> Iterator[None]:
-    """Hold the run folder `path` for this process while the block runs: a second `dcrl train` (a resume started
-    twice, two grids with one folder) would interleave its checkpoints and metrics with this one's, so it is refused
-    with RunFolderBusyError naming the holder. The lock goes with the process, however it ends (flock)."""
+def holding_run_folder(path: Path) -> Iterator[int]:
+    """Hold the run folder `path` for this process while the block runs; the block gets the lock's descriptor.
+
+    A second `dcrl train` of the folder (a resume started twice, two grids with one `out`) would interleave its
+    checkpoints and metrics with this one's, so it is refused with RunFolderBusyError naming the holder. The lock is
+    an flock on the folder's run.lock: it goes when the last process that shares the descriptor exits, however it
+    ends, so a launcher passes it to the services that write the folder. A folder this call created and nothing
+    else wrote into (a start that failed) is removed again.
+    """
+    created = not path.exists()
     path.mkdir(parents=True, exist_ok=True)
     fd = os.open(path / RUN_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         if not take_flock(fd):
             holder = lock_holder(path / RUN_LOCK) or {}
+            who = f"pid {holder['pid']} on {holder.get('host')}" if holder.get("pid") else "another process"
             raise RunFolderBusyError(
-                f"{path} is being written by another run (pid {holder.get('pid')} on {holder.get('host')}): wait for "
-                "it to end, or stop it (Ctrl-C or SIGTERM keeps its checkpoint) and continue it with --resume"
+                f"{path} is being written by another run ({who}): wait for it to end, or stop it (Ctrl-C or "
+                "SIGTERM keeps its checkpoint) and continue it with --resume"
             )
         os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": os.uname().nodename, "since": time.time()}).encode(), 0)
-        yield
+        holder_text = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()})
+        os.pwrite(fd, holder_text.encode(), 0)
+        yield fd
     finally:
+        if created and [entry.name for entry in path.iterdir()] == [RUN_LOCK]:
+            (path / RUN_LOCK).unlink()
+            path.rmdir()
         os.close(fd)
 
 

@@ -182,10 +182,12 @@ def command_starter(
     environment: Mapping[str, str],
     log_path: Path | None = None,
     first_start: str = "started",
+    pass_fds: tuple[int, ...] = (),
 ) -> Starter:
     """A starter of `command(restarts)` as a subprocess in a session of its own, its output appended to `log_path`
     (a restarted or resumed child keeps the log of the one before it, the crash's among them), each start marked
-    there with a line: `--- <first_start> <time> ---`, then `--- restarted (N) <time> ---`."""
+    there with a line: `--- <first_start> <time> ---`, then `--- restarted (N) <time> ---`. `pass_fds` stay open
+    in the child (a lock it must hold while it lives)."""
 
     def start(restarts: int) -> ChildProcess:
         output = None
@@ -201,6 +203,7 @@ def command_starter(
                 stderr=subprocess.STDOUT if output is not None else None,
                 env=dict(environment),
                 start_new_session=True,
+                pass_fds=pass_fds,
             )
         finally:
             if output is not None:

@@ -293,3 +293,15 @@ def test_a_resumed_service_takes_flags_that_agree_with_its_run_and_refuses_the_o
     assert other.exit_code == 2 and "leave out --env" in other.output, other.output
     seed = CliRunner().invoke(app, ["curriculum", "--resume", "--run-dir", str(run), "--seed", "4"])
     assert seed.exit_code == 2 and "leave out --seed" in seed.output, seed.output
+
+
+def test_actual_goals_need_relabeling_and_a_share_in_zero_to_one():
+    def replay(**changes: object) -> RunConfig:
+        return dataclasses.replace(RunConfig(), replay=dataclasses.replace(RunConfig().replay, **changes))
+
+    with pytest.raises(ConfigError, match=r"actual_goal_fraction = 0.5 with replay.her_k = 0.*her_k >= 1"):
+        replay(her_k=0, actual_goal_fraction=0.5).validate()
+    with pytest.raises(ConfigError, match=r"actual_goal_fraction.*1.5.*0.0 to 1.0"):
+        replay(actual_goal_fraction=1.5).validate()
+    replay(her_k=0, actual_goal_fraction=0.0).validate()
+    replay(actual_goal_fraction=1.0).validate()

@@ -1205,6 +1205,7 @@ def test_a_run_trained_outside_the_grid_shows_as_running_and_the_queue_leaves_it
         assert state[1] == "running" and f"pid {os.getpid()}" in " ".join(state), state
         result = invoke("run", grid_file)
         assert result.exit_code == 0, result.output
-        assert f"skip    {run.name}: running outside this grid (pid {os.getpid()} on " in result.output
+        assert f"skip    {run.name}: running (pid {os.getpid()} on " in result.output
+        assert "outside this grid)" in result.output
         assert not (run.folder / "metrics.csv").exists()
     assert status_rows(invoke("status", grid_file).output)[run.name][1] == "pending"

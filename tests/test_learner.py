@@ -10,7 +10,7 @@ import torch
 
 from dcrl.agent import Policy, RunningNormalizer
 from dcrl.agent.policy import weight_templates
-from dcrl.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.config import CherConfig, CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.data import Episode
 from dcrl.envs import make_reward_function, task_spec
 from dcrl.protocol import InvalidArrayError, decode_policy, encode_policy
@@ -263,12 +263,16 @@ def test_learner_counts_and_batch_composition(reward_fn):
         learner.set_augmentation_goals(np.zeros((4, 2), np.float32))
 
 
-def test_the_learner_draws_actual_goals_by_its_replay_setting_and_its_normalizer_follows_the_mix(reward_fn):
-    """replay.actual_goal_fraction reaches the batches the learner trains on: with her_k 4 and fraction 1 no goal is a
-    future achieved goal; every goal is a stored episode's pursued goal. Its normalizer then sees future goals in
-    the share training gives them (none)."""
+@pytest.mark.parametrize("strategy", [Strategy.HER, Strategy.CHER, Strategy.MEP])
+def test_the_learner_draws_actual_goals_by_its_replay_setting_and_its_normalizer_follows_the_mix(reward_fn, strategy):
+    """replay.actual_goal_fraction reaches the batches the learner trains on, on each of its ways of drawing them
+    (uniform, CHER's selection, MEP's priorities): with her_k 4 and fraction 1 no goal is a future achieved goal;
+    every goal is a stored episode's pursued goal. Its normalizer then sees future goals in the share training
+    gives them (none)."""
     actual = dataclasses.replace(
-        small_config(strategy=Strategy.HER), replay=ReplayConfig(capacity=50 * 20, actual_goal_fraction=1.0)
+        small_config(strategy=strategy),
+        replay=ReplayConfig(capacity=50 * 20, actual_goal_fraction=1.0),
+        cher=CherConfig(picks_per_group=8, candidates_per_group=16),  # whole groups in a batch of 32
     )
     learner = filled_learner(actual, reward_fn)
     stored_goals = learner.buffer.goal[: learner.buffer.episodes_stored]

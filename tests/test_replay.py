@@ -177,11 +177,29 @@ def test_actual_goals_replace_that_share_of_the_future_goals_with_stored_episode
     assert (batch.reward[other] == -1.0).all()  # another episode's goal is never where this one ends
 
 
+def reference_future_goals(buffer, episode, step, probability, rng):
+    """HER future relabeling as it was written before actual goals existed, plainly: the same draws in the same
+    order (the relabel coin of every row, then a future row for each relabeled one)."""
+    goal = buffer.goal[episode].copy()
+    relabel = rng.random(len(episode)) < probability
+    for row in np.flatnonzero(relabel):
+        goal[row] = buffer.achieved_goal[episode[row], rng.integers(step[row] + 1, buffer.steps_per_episode + 1)]
+    return goal
+
+
 def test_actual_fraction_zero_draws_the_batches_it_drew_before_and_one_takes_every_relabeled_goal(reward_fn):
+    """Runs made before the setting existed resume with the same random stream: at 0 no draw is added."""
+    from dcrl.services.learner import her_future_goals
+
     buffer = filled_buffer(PUSH, capacity_episodes=6, episodes=6)
+    episode = np.random.default_rng(7).integers(0, 6, size=400)
+    step = np.random.default_rng(8).integers(0, PUSH.max_episode_steps, size=400)
+    ours, reference = np.random.default_rng(5), np.random.default_rng(5)
+    zero = her_future_goals(buffer.achieved_goal, buffer.goal, episode, step, 0.8, ours, 0.0)
+    np.testing.assert_array_equal(zero, reference_future_goals(buffer, episode, step, 0.8, reference))
+    assert ours.random() == reference.random()  # and nothing more was drawn: the next batch is the one of before
+
     plain = sample_her_batch(buffer, 5000, 0.8, reward_fn, np.random.default_rng(5))
-    zero = sample_her_batch(buffer, 5000, 0.8, reward_fn, np.random.default_rng(5), actual_fraction=0.0)
-    np.testing.assert_array_equal(plain.goal, zero.goal)
     every = sample_her_batch(buffer, 5000, 0.8, reward_fn, np.random.default_rng(5), actual_fraction=1.0)
     np.testing.assert_array_equal(every.observation, plain.observation)  # same transitions: the draw comes after
     relabeled = plain.goal[:, 2] == 0.0

@@ -261,6 +261,7 @@ def test_a_run_folder_has_one_writer_and_the_lock_goes_with_its_process(processe
     assert lock_holder(run / RUN_LOCK) is None
     with holding_run_folder(run):  # free again once the block is left
         pass
+    assert not run.exists()  # a folder the lock created and nothing else wrote into (a failed start) is gone again
 
     holder = processes.start(
         [sys.executable, "-c", "import sys, time; from pathlib import Path; from dcrl.runs import holding_run_folder\n"
@@ -278,3 +279,29 @@ def test_a_run_folder_has_one_writer_and_the_lock_goes_with_its_process(processe
     assert lock_holder(run / RUN_LOCK) is None  # the kernel let go with the process
     with holding_run_folder(run):
         pass
+
+
+def test_the_services_of_a_distributed_run_hold_its_folder_while_they_live(tmp_path):
+    """The launcher passes the folder's lock to the services it starts: a learner still writing its checkpoint after
+    its launcher died (SIGKILL) keeps the folder held, and the kernel frees it with the last of them."""
+    import sys
+
+    from dcrl.runs import RUN_LOCK, RunFolderBusyError, holding_run_folder, lock_holder
+    from dcrl.supervisor import command_starter
+
+    run = tmp_path / "run"
+    with holding_run_folder(run) as folder_lock:
+        (run / "config.json").write_text("{}")  # the run started: the folder is no longer removed on the way out
+        start = command_starter(
+            lambda restarts: [sys.executable, "-c", "import time; time.sleep(600)"], dict(os.environ),
+            pass_fds=(folder_lock,),
+        )  # fmt: skip
+        service = start(0)
+    try:
+        assert lock_holder(run / RUN_LOCK) is not None  # the launcher let go; its service has not
+        with pytest.raises(RunFolderBusyError), holding_run_folder(run):
+            pass
+    finally:
+        service.kill()
+        service.wait(timeout=60)
+    assert lock_holder(run / RUN_LOCK) is None
