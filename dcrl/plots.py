@@ -423,6 +423,7 @@ def draw_curves(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     by_task = panels(curves, task_order)
     figure, grid = plt.subplots(1, len(by_task), figsize=(5.0 * len(by_task), 3.6), sharey=True, squeeze=False)
@@ -454,6 +455,8 @@ def draw_curves(
                 )
         axes.set_title(title if title and len(by_task) == 1 else env_id)
         axes.set_xlabel(f"epoch ({epoch_env_steps:,d} env steps)" if epoch_env_steps else "env steps")
+        if not epoch_env_steps:  # 1,000,000 as "1M", 400,000 as "400k": whole numbers of env steps overlap
+            axes.xaxis.set_major_formatter(FuncFormatter(lambda value, _position: short_count(value)))
         axes.set_ylim(-0.02, 1.02)
         axes.grid(alpha=0.3)
         axes.legend(loc="upper left", fontsize="small")
@@ -462,6 +465,14 @@ def draw_curves(
         figure.suptitle(title)
     figure.tight_layout()
     return figure
+
+
+def short_count(value: float) -> str:
+    """A count for an axis tick: 0, 500, 20k, 400k, 1M, 1.5M."""
+    for size, suffix in ((1_000_000, "M"), (1_000, "k")):
+        if abs(value) >= size:
+            return f"{value / size:g}{suffix}"
+    return f"{value:g}"
 
 
 def plot_curves(curves: Sequence[Curve], title: str, out: Path, epoch_env_steps: int | None = None) -> None:

@@ -404,3 +404,11 @@ def test_epochs_are_those_of_the_runs_preset_and_mixed_epochs_are_refused(tmp_pa
     assert axes.lines[0].get_xdata().tolist() == [0.25]
     result = invoke(tmp_path / "paper-s0", tmp_path / "single-s0", "--out", tmp_path / "f.png", "--epochs")
     assert result.exit_code == 2 and "different epochs" in result.output
+
+
+def test_env_step_ticks_are_short_counts():
+    from dcrl.plots import short_count
+
+    assert [short_count(v) for v in (0, 500, 20_000, 400_000, 1_000_000, 1_500_000)] == [
+        "0", "500", "20k", "400k", "1M", "1.5M"
+    ]  # fmt: skip
