@@ -775,10 +775,13 @@ def run_holder(grid: Grid, run: GridRun) -> dict[str, Any] | None:
     """Who runs `run` now: the holder of its grid lock (a queue's run), else of its folder's own lock (a `dcrl
     train` started outside this grid, marked `outside`), else None."""
     holder = lock_holder(lock_path(grid.out, run.name))
-    if holder is not None:
-        return holder
-    outside = lock_holder(run.folder / RUN_LOCK)
-    return None if outside is None else {**outside, "outside": True}
+    return holder if holder is not None else outside_holder(run.folder)
+
+
+def outside_holder(folder: Path) -> dict[str, Any] | None:
+    """Who holds the run folder's own lock (any `dcrl train` of it), marked `outside`; None when nobody does."""
+    holder = lock_holder(folder / RUN_LOCK)
+    return None if holder is None else {**holder, "outside": True}
 
 
 def _holder_text(holder: Mapping[str, Any]) -> str:
@@ -1111,10 +1114,10 @@ def begin_attempt(ticket: Ticket) -> Attempt | Skipped:
     try:
         config = ticket.run_config
         folder = Path(ticket.folder)
-        outside = lock_holder(folder / RUN_LOCK)
+        outside = outside_holder(folder)
         if outside is not None:  # a dcrl train started by hand (or by another grid) writes this folder now
             lock.release()
-            return Skipped(ticket.name, f"running ({_holder_text({**outside, 'outside': True})})", True)
+            return Skipped(ticket.name, f"running ({_holder_text(outside)})", True)
         decision = decide(read_progress(folder), config, ticket.serial, folder)
         if decision.action is Action.SKIP:
             lock.release()
