@@ -54,8 +54,8 @@ RESUME_MAY_DIFFER = (*RESUME_MAY_CHANGE, "run_dir")
 (`dcrl.runs.config_differences`): what it may change, and run_dir, where the folder is now (a folder moved or named
 by another path holds the same run). Everything else is the run's own: a resume continues the run that config.json
 describes, so that a serial run resumed computes what one never stopped would have. `dcrl experiment` lets its
-folders differ in torch_threads too (`dcrl.experiment.GRID_MAY_DIFFER`): it asks whether a folder holds the grid's
-run, not which config continues it, and its resumes keep the folder's threads."""
+folders differ in torch_threads too (`dcrl.experiment.folders.GRID_MAY_DIFFER`): it asks whether a folder holds the
+grid's run, not which config continues it, and its resumes keep the folder's threads."""
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ The pure part (reading a run into a `Run`, grouping, labels, aggregation) is sep
 (`plot_curves`) with matplotlib.
 
 A caller that knows which runs make a curve (an experiment grid: a strategy and a named variant of its settings,
-dcrl/experiment.py) groups them itself and names the curve: `labelled_curves` takes the runs by label, averages
+dcrl/experiment/figures.py) groups them itself and names the curve: `labelled_curves` takes the runs by label, averages
 them per task the same way, and `draw_curves` keeps the caller's order of panels and one colour per label across
 panels; `save_figure` writes a figure in several formats at once (PNG to look at, PDF for a paper).
 """

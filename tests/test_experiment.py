@@ -23,38 +23,26 @@ from dcrl.api import RESUME_MAY_DIFFER, checked_resume_config
 from dcrl.cli import app
 from dcrl.config import Ranking, RunConfig
 from dcrl.errors import ConfigError
-from dcrl.experiment import (
+from dcrl.experiment.attempt import Skipped, Ticket, _ignore_time_limit_warning, begin_attempt
+from dcrl.experiment.figures import WallTime, wall_time_table, wall_times
+from dcrl.experiment.folders import (
     GRID_MAY_DIFFER,
     Action,
     Executor,
     FolderProgress,
     Outcome,
-    RunLock,
-    RunState,
-    Skipped,
-    StateFile,
-    StateRecord,
-    Ticket,
-    WallTime,
-    _ignore_time_limit_warning,
-    begin_attempt,
     decide,
-    figure_runs,
     is_finished,
-    load_grid,
-    lock_holder,
-    lock_path,
     outcome_of,
     read_progress,
-    run_folder_name,
-    run_state,
     train_command,
-    wall_time_table,
-    wall_times,
 )
+from dcrl.experiment.grid import figure_runs, load_grid, run_folder_name
+from dcrl.experiment.state import RunLock, StateFile, StateRecord, lock_path
+from dcrl.experiment.status import RunState, run_state
 from dcrl.goal_scatter import GoalView, save_goal_view
 from dcrl.plots import labelled_curves, make_run
-from dcrl.runs import METRIC_COLUMNS, SettingDifference, config_differences, read_metrics
+from dcrl.runs import METRIC_COLUMNS, SettingDifference, config_differences, lock_holder, read_metrics
 
 from .harness import ProcessOwner, alive, wait_until
 
@@ -942,7 +930,7 @@ def test_slurm_submits_every_unfinished_run_as_one_array_and_records_the_job_ids
 
     import submitit
 
-    from dcrl.experiment import RunJob
+    from dcrl.experiment.attempt import RunJob
 
     created, parameters, arrays = [], {}, []
 
@@ -981,7 +969,7 @@ def test_slurm_submits_every_unfinished_run_as_one_array_and_records_the_job_ids
     rows = status_rows(invoke("status", hand_made).output)
     assert rows["FetchReach-v4-her-s4"][1] == "pending" and "job 100_3" in " ".join(rows["FetchReach-v4-her-s4"])
     # Submitted again while those jobs wait: nothing is submitted twice.
-    monkeypatch.setattr("dcrl.experiment._slurm_job_waiting", lambda grid, job_id: True)
+    monkeypatch.setattr("dcrl.experiment.queue._slurm_job_waiting", lambda grid, job_id: True)
     again = invoke("run", hand_made, "--executor", "slurm")
     assert again.exit_code == 0 and len(arrays) == 1
     assert "skip    FetchReach-v4-her-s4: already submitted as job 100_3" in again.output
@@ -992,7 +980,7 @@ def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued
     train` here, which exits 130 on it), is recorded interrupted, and the requeued job is the same ticket's."""
     import threading
 
-    from dcrl.experiment import RunJob
+    from dcrl.experiment.attempt import RunJob
 
     script = (
         "import signal, sys, time\n"
@@ -1001,7 +989,7 @@ def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued
         "time.sleep(60)\n"
     )
     stand_in = [sys.executable, "-c", script]
-    monkeypatch.setattr("dcrl.experiment.train_command", lambda *args: stand_in)
+    monkeypatch.setattr("dcrl.experiment.attempt.train_command", lambda *args: stand_in)
     grid = load_grid(hand_made)
     run = grid.runs[4]
     ticket = Ticket.of(grid, run, Executor.SLURM)
