@@ -17,6 +17,7 @@ from typing import Annotated, Any
 
 import typer
 from typer._click.core import Context as ClickContext  # typer vendors click: its Command's methods take this
+from typer._click.core import ParameterSource
 from typer.core import TyperCommand, TyperOption
 from typer.main import _get_param
 from typer.models import ParamMeta
@@ -26,6 +27,7 @@ from dcrl.config import RunConfig, shown_defaults
 from dcrl.errors import ConfigError
 from dcrl.experiment import experiment_app
 from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names
+from dcrl.runs import trained_serially
 from dcrl.settings import DeclaredSetting, declared_settings, to_plain
 
 app = typer.Typer(
@@ -185,7 +187,9 @@ def train(
     serial: Annotated[
         bool,
         typer.Option(
-            "--serial", help="All components in one process, no Zenoh. Default: off: the services as processes."
+            "--serial",
+            help="All components in one process, no Zenoh. Default: off: the services as processes; with --resume, "
+            "the way the run was trained.",
         ),
     ] = False,
     resume: Annotated[
@@ -219,6 +223,8 @@ def train(
     or SIGTERM stopped it (with a checkpoint: continue with --resume), 1 when a service stopped for good.
     """
     given = given_settings(ctx)
+    if resume is not None and ctx.get_parameter_source("serial") is ParameterSource.DEFAULT:
+        serial = trained_serially(resume)
     if resume is not None:
         refused = [entry.flag for name, (entry, _) in given.items() if name not in RESUME_MAY_CHANGE]
         if config_file is not None:

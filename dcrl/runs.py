@@ -341,6 +341,15 @@ def check_new_run_folder(path: Path, overwrite: bool) -> None:
     _clear_run(path)
 
 
+def trained_serially(path: Path) -> bool:
+    """Whether the run in `path` was trained in one process: it holds a serial checkpoint and no learner checkpoint.
+
+    `dcrl train --resume` continues a run the way it was trained unless --serial says otherwise, so a resume needs
+    no flag that the start had."""
+    checkpoints = path / "checkpoints"
+    return (checkpoints / SERIAL_CHECKPOINT).is_file() and not (checkpoints / LEARNER_CHECKPOINT).is_file()
+
+
 RUN_LOCK = "run.lock"
 """The file in a run folder that `dcrl train` holds an exclusive flock on while it writes the folder."""
 

@@ -173,7 +173,8 @@ def test_dcrl_train_resume_continues_the_run_and_refuses_other_settings(tmp_path
     assert again.exit_code == 2 and "--resume" in again.output and "--overwrite" in again.output
     mixed = runner.invoke(app, ["train", "--serial", "--resume", str(run), "--seed", "4"])
     assert mixed.exit_code == 2 and "only --steps" in mixed.output
-    resumed = runner.invoke(app, ["train", "--serial", "--resume", str(run), "--steps", "600"])
+    # No --serial: a resume continues the run the way it was trained (its folder holds the serial checkpoint).
+    resumed = runner.invoke(app, ["train", "--resume", str(run), "--steps", "600"])
     assert resumed.exit_code == 0, resumed.output
     assert "resuming at 300 env steps" in resumed.output
     assert [r["env_steps"] for r in read_metrics(run)] == [300, 600]
