@@ -59,8 +59,10 @@ def run_queue(grid_file: Path, minutes: float) -> int:
     """`dcrl experiment run GRID` until it ends or `minutes` pass (then SIGINT: every run stops with a checkpoint)."""
     queue = subprocess.Popen([sys.executable, "-m", "dcrl", "experiment", "run", str(grid_file)])
     deadline = time.monotonic() + minutes * 60
-    # SIGTERM to this script (a `kill`, a job scheduler) stops the queue as the deadline does.
+    # SIGTERM to this script (a `kill`, a job scheduler) stops the queue as the deadline does, and so does SIGINT,
+    # also where the shell started the script in the background (`&`), which makes Python ignore SIGINT.
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         while queue.poll() is None and time.monotonic() < deadline:
             time.sleep(2.0)
