@@ -253,16 +253,19 @@ def to_plain(value: Any) -> Any:
 
 def shown_default(entry: DeclaredSetting, per_preset: dict[str, Any]) -> str:
     """A setting's default as --help and the README show it: its plain value under each preset (the command line's
-    default preset first), or one value where the presets agree."""
+    default preset first), the presets that agree named together, or one value where all of them agree."""
 
     def words(value: Any) -> str:
         if value is None:
             return f"unset: {entry.declaration.unset}"
         return str(value).lower() if isinstance(value, bool) else str(value)
 
-    if len({repr(value) for value in per_preset.values()}) == 1:
-        return words(next(iter(per_preset.values())))
-    return ", ".join(f"{words(value)} ({name})" for name, value in per_preset.items())
+    presets_by_value: dict[str, list[str]] = {}  # in order of first appearance: the default preset's value first
+    for name, value in per_preset.items():
+        presets_by_value.setdefault(words(value), []).append(name)
+    if len(presets_by_value) == 1:
+        return next(iter(presets_by_value))
+    return ", ".join(f"{value} ({', '.join(names)})" for value, names in presets_by_value.items())
 
 
 def settings_table(entries: list[DeclaredSetting], defaults: dict[str, str]) -> str:

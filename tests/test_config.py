@@ -259,7 +259,9 @@ def test_help_shows_each_setting_with_its_default(name):
     for entry in SETTINGS:
         assert entry.flag in text, (name, entry.flag)
         assert f"Default: {defaults[entry.name]}." in text, (name, entry.name)
-    assert "Default: 4096 (paper), 256 (single-worker)." in text  # ddpg.batch_size, by preset
+    assert "Default: 4096 (paper, fast), 256 (single-worker)." in text  # ddpg.batch_size, by preset
+    # The command line's preset first, the presets that agree together:
+    assert "Default: 40 (paper, single-worker), 1 (fast)." in text  # ddpg.target_update_interval
     assert "Default: FetchPush-v4." in text
 
 

@@ -4,8 +4,13 @@ The FetchPush test is the one to run after a change to the algorithm (under an h
 
     bash scripts/test.sh -m slow -k paper_preset
 
-DCRL_PUSH_STEPS sets its env-step budget (default 800,000) and DCRL_COMPARE_STEPS the budget of the serial against
-distributed comparison (default 60,000).
+and its quicker sibling under the `fast` preset (about 40 minutes):
+
+    bash scripts/test.sh -m slow -k fast_preset
+
+DCRL_PUSH_STEPS sets the paper preset test's env-step budget (default 800,000), DCRL_FAST_PUSH_STEPS the fast preset
+test's (default 500,000), and DCRL_COMPARE_STEPS the budget of the serial against distributed comparison (default
+60,000).
 """
 
 from __future__ import annotations
@@ -34,13 +39,20 @@ def services_started_here():
 
 
 def config_for(
-    env_id: str, steps: int, eval_every: int, eval_episodes: int, seed: int = 0, preset: str = "single-worker"
+    env_id: str,
+    steps: int,
+    eval_every: int,
+    eval_episodes: int,
+    seed: int = 0,
+    preset: str = "single-worker",
+    strategy: str = "dcrl",
 ):
     return build_config(
         None,
         {
             "env_id": env_id,
             "seed": seed,
+            "curriculum": {"strategy": strategy},
             "schedule": {
                 "total_env_steps": steps,
                 "eval_every_env_steps": eval_every,
@@ -80,6 +92,19 @@ def test_distributed_fetch_push_learns_as_well_as_serial_at_equal_env_steps(tmp_
     assert abs(tail_serial - tail_distributed) <= 0.2, (serial_curve, distributed_curve)
 
 
+def fetch_push_until(preset: str, steps: int, target: float) -> list[tuple[int, float]]:
+    """HER on FetchPush-v4 under `preset`, seed 0, serially, 40 test episodes every 20,000 env steps, until test
+    success reaches `target` or `steps` run out: the curve as (env steps, test success)."""
+    config = config_for("FetchPush-v4", steps, 20_000, 40, seed=0, preset=preset, strategy="her")
+    config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, stop_at_test_success=target))
+    trainer = SerialTrainer(config)
+    try:
+        history = trainer.run()
+    finally:
+        trainer.close()
+    return [(epoch.env_steps, epoch.test_success) for epoch in history]
+
+
 def test_the_paper_preset_learns_fetch_push_with_her():
     """The paper's regime takes FetchPush-v4 off the floor: test success >= 0.5 (40 test episodes).
 
@@ -87,10 +112,17 @@ def test_the_paper_preset_learns_fetch_push_with_her():
     preset first reached 0.5 at 620,000 env steps with seed 0 (0.9 at 740,000), and at 700,000 in an earlier
     embedded run with seed 2. The test stops at the first epoch that gets there.
     """
-    steps = int(os.environ.get("DCRL_PUSH_STEPS", "800000"))
-    config = config_for("FetchPush-v4", steps, 20_000, 40, seed=0, preset="paper")
-    config = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, stop_at_test_success=0.5))
-    trainer = SerialTrainer(config)
-    history = trainer.run()
-    trainer.close()
-    assert max(epoch.test_success for epoch in history) >= 0.5, [(e.env_steps, e.test_success) for e in history]
+    curve = fetch_push_until("paper", int(os.environ.get("DCRL_PUSH_STEPS", "800000")), 0.5)
+    assert max(success for _, success in curve) >= 0.5, curve
+
+
+def test_the_fast_preset_takes_fetch_push_to_090_with_her():
+    """The `fast` preset (the paper's, with the target networks moved after every update) takes FetchPush-v4 to
+    test success >= 0.9 (40 test episodes).
+
+    The budget is what the measured runs justify (docs/results.md, "Fast learners"): HER under this preset's settings
+    first reached 0.9 at 420,000 env steps with seed 0 and 300,000 with seed 1. The test stops at the first epoch
+    that gets there.
+    """
+    curve = fetch_push_until("fast", int(os.environ.get("DCRL_FAST_PUSH_STEPS", "500000")), 0.9)
+    assert max(success for _, success in curve) >= 0.9, curve

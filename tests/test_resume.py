@@ -52,12 +52,39 @@ def test_presets_layer_under_the_config_file_and_the_flags(tmp_path):
     assert build_config(None, {}).preset == "paper"  # dcrl train's default
 
 
+@pytest.mark.parametrize("env_id", ["FetchPush-v4", "FetchSlide-v4", "dcrl/FetchPushObstacle-v0"])
+def test_the_fast_preset_is_the_paper_preset_with_the_target_networks_moved_after_every_update(env_id):
+    fast = RunConfig.from_preset("fast", {"env_id": env_id})
+    paper = RunConfig.from_preset("paper", {"env_id": env_id})
+    assert fast.preset == "fast" and fast.ddpg.target_update_interval == 1 != paper.ddpg.target_update_interval
+    paper_target = dataclasses.replace(fast.ddpg, target_update_interval=paper.ddpg.target_update_interval)
+    as_paper = dataclasses.replace(fast, preset="paper", ddpg=paper_target)
+    assert as_paper == paper  # everything else, the per-task alpha included, is the paper's
+
+
+def test_a_preset_extends_another_and_a_bad_extension_is_refused(tmp_path, monkeypatch):
+    (tmp_path / "base.toml").write_text('[default.ddpg]\nbatch_size = 64\n[tasks."FetchSlide-v4".ddpg]\ngamma = 0.9\n')
+    (tmp_path / "child.toml").write_text('extends = "base"\n[default.ddpg]\ngamma = 0.5\n')
+    (tmp_path / "loop.toml").write_text('extends = "loop2"\n')
+    (tmp_path / "loop2.toml").write_text('extends = "loop"\n')
+    (tmp_path / "typo.toml").write_text('extends = "bsae"\n')
+    monkeypatch.setattr("dcrl.presets.resources.files", lambda package: tmp_path)
+    # The child's own defaults go on top of everything the base gives the task, the base's task table included.
+    assert preset_settings("child", "FetchPush-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.5}}
+    assert preset_settings("child", "FetchSlide-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.5}}
+    assert preset_settings("base", "FetchSlide-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.9}}
+    with pytest.raises(ConfigError, match="extends itself .loop -> loop2 -> loop"):
+        preset_settings("loop", "FetchPush-v4")
+    with pytest.raises(ConfigError, match="preset typo: extends = 'bsae'; allowed: base, child"):
+        preset_settings("typo", "FetchPush-v4")
+
+
 def test_an_unknown_preset_is_refused_with_the_known_ones():
-    with pytest.raises(ConfigError, match="allowed: paper, single-worker"):
+    with pytest.raises(ConfigError, match="allowed: fast, paper, single-worker"):
         preset_settings("papr", "FetchPush-v4")
-    assert {"paper", "single-worker"} <= set(preset_names())
+    assert {"fast", "paper", "single-worker"} <= set(preset_names())
     result = CliRunner().invoke(app, ["train", "--preset", "nope", "--serial"])
-    assert result.exit_code == 2 and "allowed: paper, single-worker" in result.output
+    assert result.exit_code == 2 and "allowed: fast, paper, single-worker" in result.output
 
 
 def tiny(path: Path, strategy: Strategy = Strategy.DCRL, steps: int = 1200) -> RunConfig:
