@@ -27,7 +27,7 @@ from dcrl.config import RunConfig, shown_defaults
 from dcrl.errors import ConfigError
 from dcrl.experiment import experiment_app
 from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names
-from dcrl.runs import trained_serially
+from dcrl.runs import LEARNER_CHECKPOINT, SERIAL_CHECKPOINT, trained_serially
 from dcrl.settings import DeclaredSetting, declared_settings, to_plain
 
 app = typer.Typer(
@@ -238,6 +238,14 @@ def train(
     try:
         if resume is not None:
             config = resumed_config(resume, as_overrides(given))
+            # Neither mode's own refusal fits a folder without any checkpoint (each asks about the other mode).
+            checkpoints = resume / "checkpoints"
+            if not any((checkpoints / name).is_file() for name in (SERIAL_CHECKPOINT, LEARNER_CHECKPOINT)):
+                raise ConfigError(
+                    f"--resume: {resume}/checkpoints holds no checkpoint to continue from ({SERIAL_CHECKPOINT} of a "
+                    f"serial run, {LEARNER_CHECKPOINT} of a distributed one; a run that ended before its first has "
+                    "none): start it again with --overwrite"
+                )
         else:
             config = build_config(config_file, as_overrides(given), actors_share_machine=not serial)
     except ConfigError as error:

@@ -344,8 +344,9 @@ def check_new_run_folder(path: Path, overwrite: bool) -> None:
 def trained_serially(path: Path) -> bool:
     """Whether the run in `path` was trained in one process: it holds a serial checkpoint and no learner checkpoint.
 
-    `dcrl train --resume` continues a run the way it was trained unless --serial says otherwise, so a resume needs
-    no flag that the start had."""
+    `dcrl train --resume` without --serial continues a run the way it was trained, so a resume needs no flag that
+    the start had (--serial given asks for the serial checkpoint, and is refused on a distributed run's folder). A
+    folder with both checkpoints counts as distributed."""
     checkpoints = path / "checkpoints"
     return (checkpoints / SERIAL_CHECKPOINT).is_file() and not (checkpoints / LEARNER_CHECKPOINT).is_file()
 

@@ -11,12 +11,13 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+import dcrl.api
 from dcrl.checkpoint import load_checkpoint, save_atomically
 from dcrl.cli import app, build_config
 from dcrl.config import RunConfig, Strategy
 from dcrl.errors import ConfigError
 from dcrl.presets import preset_names, preset_settings
-from dcrl.runs import RunFolder, RunFolderExistsError, read_metrics
+from dcrl.runs import RunFolder, RunFolderExistsError, read_metrics, trained_serially
 from dcrl.serial import SerialTrainer
 
 from .harness import wait_until
@@ -208,6 +209,57 @@ def test_dcrl_train_resume_continues_the_run_and_refuses_other_settings(tmp_path
     assert json.loads((run / "config.json").read_text())["schedule"]["total_env_steps"] == 600
     not_serial = runner.invoke(app, ["train", "--resume", str(tmp_path / "nothing")])
     assert not_serial.exit_code == 2 and "no config.json" in not_serial.output
+
+
+def stopped_run_folder(path: Path, checkpoints: tuple[str, ...]) -> Path:
+    """A run folder as a stopped run leaves it: its config.json and the (here empty) checkpoint files named."""
+    (path / "checkpoints").mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(RunConfig(env_id="FetchReach-v4").resolved().to_dict()))
+    for name in checkpoints:
+        (path / "checkpoints" / name).write_bytes(b"")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("checkpoints", "serially"),
+    [
+        ((), False),
+        (("resume.pt",), True),
+        (("learner-resume.pt", "curriculum-resume.pt"), False),
+        (("resume.pt", "learner-resume.pt"), False),
+    ],
+)
+def test_dcrl_train_resume_without_serial_continues_the_run_in_the_mode_of_its_checkpoint(
+    tmp_path, monkeypatch, checkpoints, serially
+):
+    run = stopped_run_folder(tmp_path / "run", checkpoints)
+    assert trained_serially(run) is serially
+    modes = []
+
+    def recorded(config, serial, **kwargs):
+        modes.append(serial)
+        return dcrl.api.TrainResult(run, (), stopped=False)
+
+    monkeypatch.setattr(dcrl.api, "train", recorded)
+    inferred = CliRunner().invoke(app, ["train", "--resume", str(run)])
+    explicit = CliRunner().invoke(app, ["train", "--serial", "--resume", str(run)])
+    if checkpoints:
+        assert inferred.exit_code == explicit.exit_code == 0, (inferred.output, explicit.output)
+        assert modes == [serially, True]  # --serial given is taken as given
+    else:  # neither mode's checkpoint: refused before either mode is asked, and told how to start again
+        for result in (inferred, explicit):
+            assert result.exit_code == 2 and "holds no checkpoint to continue from" in result.output, result.output
+            assert "--overwrite" in result.output
+        assert modes == []
+
+
+def test_dcrl_train_serial_resume_of_a_distributed_run_is_refused_before_anything_trains(tmp_path):
+    run = stopped_run_folder(tmp_path / "run", ("learner-resume.pt", "curriculum-resume.pt"))
+    result = CliRunner().invoke(app, ["train", "--serial", "--resume", str(run)])
+    assert result.exit_code == 2 and "has no serial checkpoint" in result.output, result.output
+    assert "without --serial" in result.output
+    left = sorted(path.name for path in (run / "checkpoints").iterdir())
+    assert left == ["curriculum-resume.pt", "learner-resume.pt"]
 
 
 def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resumes(processes, tmp_path):
