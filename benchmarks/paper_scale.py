@@ -57,17 +57,26 @@ def summarize(folders: dict[str, Path], targets: list[float]) -> None:
 
 def run_queue(grid_file: Path, minutes: float) -> int:
     """`dcrl experiment run GRID` until it ends or `minutes` pass (then SIGINT: every run stops with a checkpoint)."""
-    queue = subprocess.Popen([sys.executable, "-m", "dcrl", "experiment", "run", str(grid_file)])
+    # In its own process group, so that a terminal's Ctrl-C reaches this script alone and the queue gets each SIGINT
+    # once, from here: the queue takes a second SIGINT as "stop every run at once", without its round's checkpoint.
+    queue = subprocess.Popen([sys.executable, "-m", "dcrl", "experiment", "run", str(grid_file)], process_group=0)
     deadline = time.monotonic() + minutes * 60
-    # SIGTERM to this script (a `kill`, a job scheduler) stops the queue as the deadline does, and so does SIGINT,
-    # also where the shell started the script in the background (`&`), which makes Python ignore SIGINT.
+    interrupts: list[int] = []
+
+    def interrupt(signum: int, frame: object) -> None:
+        interrupts.append(signum)
+        if queue.poll() is None:
+            queue.send_signal(signal.SIGINT)  # the first stops each run after its round, a second at once
+
+    # SIGINT is passed on also where the shell started the script in the background (`&`), which makes Python ignore
+    # it; SIGTERM to this script (a `kill`, a job scheduler) stops the queue as the deadline does.
+    signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(143))
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         while queue.poll() is None and time.monotonic() < deadline:
             time.sleep(2.0)
     finally:
-        if queue.poll() is None:
+        if queue.poll() is None and not interrupts:
             queue.send_signal(signal.SIGINT)  # the queue stops each run once, cleanly, and exits 130
         queue.wait()
     print(f"load average at the end: {os.getloadavg()}")

@@ -9,8 +9,10 @@ import dataclasses
 import json
 import os
 import signal
+import subprocess
 import sys
 import textwrap
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -1197,3 +1199,62 @@ def test_a_run_trained_outside_the_grid_shows_as_running_and_the_queue_leaves_it
         assert "outside this grid)" in result.output
         assert not (run.folder / "metrics.csv").exists()
     assert status_rows(invoke("status", grid_file).output)[run.name][1] == "pending"
+
+
+QUEUE_STAND_IN = """
+import os, signal, sys, time
+record, done = sys.argv[1], sys.argv[2]
+signal.signal(signal.SIGINT, lambda signum, frame: open(record, "a").write("SIGINT\\n"))
+open(record, "a").write("ready\\n")
+while not os.path.exists(done):
+    time.sleep(0.05)
+sys.exit(130)
+"""
+"""What stands in for `dcrl experiment run` under benchmarks/paper_scale.py: a line per SIGINT, 130 once `done` is."""
+
+PAPER_SCALE_DRIVER = """
+import importlib.util, subprocess, sys
+from pathlib import Path
+
+script, stand_in, record, done = sys.argv[1:]
+spec = importlib.util.spec_from_file_location("paper_scale", script)
+paper_scale = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(paper_scale)
+real = subprocess.Popen
+paper_scale.subprocess.Popen = lambda command, **kwargs: real([sys.executable, "-c", stand_in, record, done], **kwargs)
+sys.exit(0 if paper_scale.run_queue(Path("grid.toml"), 10.0) == 130 else 1)
+"""
+"""benchmarks/paper_scale.py's run_queue, its queue the stand-in; 0 when run_queue returned the queue's 130."""
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "ctrl-c twice", "kill -INT in the background"])
+def test_paper_scale_passes_each_sigint_on_to_the_queue_once(tmp_path, processes, how):
+    """The queue takes a second SIGINT as "stop every run at once, without its round's checkpoint": a terminal's
+    Ctrl-C, which signals the whole foreground group, must reach it once (and a second Ctrl-C once more), and a
+    `kill -INT` of the script started with `&` (SIGINT ignored) must reach it too."""
+    record, done = tmp_path / "signals", tmp_path / "done"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "paper_scale.py"
+    background = how.endswith("background")
+    ignore_sigint = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if background else None
+    driver = processes.start(
+        [sys.executable, "-c", PAPER_SCALE_DRIVER, str(script), QUEUE_STAND_IN, str(record), str(done)],
+        stdout=subprocess.DEVNULL,
+        preexec_fn=ignore_sigint,
+    )
+
+    def lines() -> list[str]:
+        return record.read_text().splitlines() if record.exists() else []
+
+    wait_until("the stand-in queue to start", lambda: lines() == ["ready"], 60)
+    presses = 2 if how == "ctrl-c twice" else 1
+    for press in range(1, presses + 1):
+        if background:
+            os.kill(driver.pid, signal.SIGINT)
+        else:
+            os.killpg(driver.pid, signal.SIGINT)  # the terminal's Ctrl-C: every process of the foreground group
+        wait_until(f"SIGINT {press} at the queue", lambda press=press: lines().count("SIGINT") >= press, 30)
+    time.sleep(0.5)  # room for a second SIGINT that should not come (the old script's own, sent at once)
+    done.touch()
+    code = driver.wait(timeout=30)
+    assert lines() == ["ready", *["SIGINT"] * presses]
+    assert code == 0  # run_queue returned the queue's 130, and the script goes on to its summary
