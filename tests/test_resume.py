@@ -65,19 +65,25 @@ def test_the_fast_preset_is_the_paper_preset_with_the_target_networks_moved_afte
 
 def test_a_preset_extends_another_and_a_bad_extension_is_refused(tmp_path, monkeypatch):
     (tmp_path / "base.toml").write_text('[default.ddpg]\nbatch_size = 64\n[tasks."FetchSlide-v4".ddpg]\ngamma = 0.9\n')
-    (tmp_path / "child.toml").write_text('extends = "base"\n[default.ddpg]\ngamma = 0.5\n')
+    (tmp_path / "child.toml").write_text(
+        'extends = "base"\n[default.ddpg]\ngamma = 0.5\n[tasks."FetchSlide-v4".ddpg]\nbatch_size = 8\n'
+    )
     (tmp_path / "loop.toml").write_text('extends = "loop2"\n')
     (tmp_path / "loop2.toml").write_text('extends = "loop"\n')
     (tmp_path / "typo.toml").write_text('extends = "bsae"\n')
     monkeypatch.setattr("dcrl.presets.resources.files", lambda package: tmp_path)
     # The child's own defaults go on top of everything the base gives the task, the base's task table included.
     assert preset_settings("child", "FetchPush-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.5}}
-    assert preset_settings("child", "FetchSlide-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.5}}
+    # On FetchSlide the child's defaults beat the base's task table (gamma), and its own task table goes on top.
+    assert preset_settings("child", "FetchSlide-v4") == {"ddpg": {"batch_size": 8, "gamma": 0.5}}
     assert preset_settings("base", "FetchSlide-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.9}}
     with pytest.raises(ConfigError, match="extends itself .loop -> loop2 -> loop"):
         preset_settings("loop", "FetchPush-v4")
     with pytest.raises(ConfigError, match="preset typo: extends = 'bsae'; allowed: base, child"):
         preset_settings("typo", "FetchPush-v4")
+    (tmp_path / "listed.toml").write_text('extends = ["base"]\n')
+    with pytest.raises(ConfigError, match=r"preset listed: extends = \['base'\]; allowed: base, child"):
+        preset_settings("listed", "FetchPush-v4")
 
 
 def test_an_unknown_preset_is_refused_with_the_known_ones():
