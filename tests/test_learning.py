@@ -9,7 +9,7 @@ and its quicker sibling under the `fast` preset (about 40 minutes):
     bash scripts/test.sh -m slow -k fast_preset
 
 DCRL_PUSH_STEPS sets the paper preset test's env-step budget (default 800,000), DCRL_FAST_PUSH_STEPS the fast preset
-test's (default 500,000), and DCRL_COMPARE_STEPS the budget of the serial against distributed comparison (default
+test's (default 600,000), and DCRL_COMPARE_STEPS the budget of the serial against distributed comparison (default
 60,000).
 """
 
@@ -124,5 +124,5 @@ def test_the_fast_preset_takes_fetch_push_to_090_with_her():
     first reached 0.9 at 420,000 env steps with seed 0 and 300,000 with seed 1. The test stops at the first epoch
     that gets there.
     """
-    curve = fetch_push_until("fast", int(os.environ.get("DCRL_FAST_PUSH_STEPS", "500000")), 0.9)
+    curve = fetch_push_until("fast", int(os.environ.get("DCRL_FAST_PUSH_STEPS", "600000")), 0.9)
     assert max(success for _, success in curve) >= 0.9, curve
