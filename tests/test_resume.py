@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import types
 from pathlib import Path
 
 import pytest
@@ -71,7 +72,8 @@ def test_a_preset_extends_another_and_a_bad_extension_is_refused(tmp_path, monke
     (tmp_path / "loop.toml").write_text('extends = "loop2"\n')
     (tmp_path / "loop2.toml").write_text('extends = "loop"\n')
     (tmp_path / "typo.toml").write_text('extends = "bsae"\n')
-    monkeypatch.setattr("dcrl.presets.resources.files", lambda package: tmp_path)
+    # The presets module reads its files through `resources`: a stand-in there, not in importlib for everyone.
+    monkeypatch.setattr("dcrl.presets.resources", types.SimpleNamespace(files=lambda package: tmp_path))
     # The child's own defaults go on top of everything the base gives the task, the base's task table included.
     assert preset_settings("child", "FetchPush-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.5}}
     # On FetchSlide the child's defaults beat the base's task table (gamma), and its own task table goes on top.
