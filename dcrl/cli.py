@@ -8,6 +8,7 @@ layout of `config.json` in a run folder), then the flags. Every command that tak
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -425,7 +426,7 @@ def learner(
 ) -> None:
     """The DDPG + HER learner: takes episodes, trains at the samples-per-insert ratio, broadcasts weights,
     evaluates every epoch and writes the run folder."""
-    from dcrl.runs import LEARNER_CHECKPOINT, RunFolder, default_run_dir
+    from dcrl.runs import LEARNER_CHECKPOINT, RunFolder, default_run_dir, holding_run_folder
     from dcrl.services.learner.service import run_learner
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
@@ -437,25 +438,26 @@ def learner(
     )
     path = run_dir or config.run_dir or default_run_dir(config)
     state = None
-    try:
-        if resume:
-            from dcrl.checkpoint import load_checkpoint
+    with contextlib.ExitStack() as held:
+        try:
+            # One learner per folder, however it was started: a second one would interleave its checkpoints.
+            held.enter_context(holding_run_folder(path, "learner"))
+            if resume:
+                from dcrl.checkpoint import load_checkpoint
 
-            checkpoint = path / "checkpoints" / LEARNER_CHECKPOINT
-            if not checkpoint.is_file():
-                raise ConfigError(f"--resume: {path} has no learner checkpoint ({checkpoint})")
-            state = load_checkpoint(checkpoint)  # once: the service resumes from this state
-            folder = RunFolder.resume(path, config, int(state["env_steps"]))
-        else:
-            folder = RunFolder(path, config, overwrite=overwrite)
-    except ConfigError as error:
-        raise fail(str(error)) from None
-    try:
+                checkpoint = path / "checkpoints" / LEARNER_CHECKPOINT
+                if not checkpoint.is_file():
+                    raise ConfigError(f"--resume: {path} has no learner checkpoint ({checkpoint})")
+                state = load_checkpoint(checkpoint)  # once: the service resumes from this state
+                folder = RunFolder.resume(path, config, int(state["env_steps"]))
+            else:
+                folder = RunFolder(path, config, overwrite=overwrite)
+        except ConfigError as error:
+            raise fail(str(error)) from None
+        held.callback(folder.close)
         with ServiceRuntime("learner", f"learner-{os.getpid()}", keys, session) as runtime:
             install_signal_handlers(runtime.request_stop)
             run_learner(config, runtime, folder, resume_state=state)
-    finally:
-        folder.close()
 
 
 @app.command(cls=ConfigCommand)
@@ -475,7 +477,7 @@ def curriculum(
     """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change.
 
     It keeps a checkpoint only where --run-dir says (a run folder named by --config alone is the learner's)."""
-    from dcrl.runs import CURRICULUM_CHECKPOINT
+    from dcrl.runs import CURRICULUM_CHECKPOINT, holding_run_folder
     from dcrl.services.curriculum.service import run_curriculum
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
@@ -485,9 +487,15 @@ def curriculum(
     config, keys, session = service_setup(
         config_file, given, run, mode, connect, listen, zenoh_config, port, log_level, run_dir if resume else None
     )
-    with ServiceRuntime("curriculum", "0", keys, session) as runtime:
-        install_signal_handlers(runtime.request_stop)
-        run_curriculum(config, runtime, run_dir, resume=resume)
+    with contextlib.ExitStack() as held:
+        if run_dir is not None:
+            try:  # one curriculum per folder: a second one would interleave its checkpoints
+                held.enter_context(holding_run_folder(run_dir, "curriculum"))
+            except ConfigError as error:
+                raise fail(str(error)) from None
+        with ServiceRuntime("curriculum", "0", keys, session) as runtime:
+            install_signal_handlers(runtime.request_stop)
+            run_curriculum(config, runtime, run_dir, resume=resume)
 
 
 @app.command(cls=ConfigCommand)

@@ -29,7 +29,7 @@ import time
 from collections.abc import Collection, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from dcrl.config import RunConfig
 from dcrl.errors import ConfigError
@@ -354,6 +354,10 @@ def trained_serially(path: Path) -> bool:
 RUN_LOCK = "run.lock"
 """The file in a run folder that `dcrl train` holds an exclusive flock on while it writes the folder."""
 
+SERVICE_LOCKS = {"learner": "learner.lock", "curriculum": "curriculum.lock"}
+"""The file each service that writes a run folder holds its own flock on: one learner and one curriculum per folder,
+however they were started (by `dcrl train`, which also holds run.lock, by compose, or by hand)."""
+
 
 class RunFolderBusyError(ConfigError):
     """A run was pointed at a folder that another living process is writing."""
@@ -400,7 +404,7 @@ def lock_holder(path: Path) -> dict[str, Any] | None:
 
 
 @contextlib.contextmanager
-def holding_run_folder(path: Path) -> Iterator[int]:
+def holding_run_folder(path: Path, service: Literal["learner", "curriculum"] | None = None) -> Iterator[int]:
     """Hold the run folder `path` for this process while the block runs; the block gets the lock's descriptor.
 
     A second `dcrl train` of the folder (a resume started twice, two grids with one `out`) would interleave its
@@ -408,16 +412,24 @@ def holding_run_folder(path: Path) -> Iterator[int]:
     an flock on the folder's run.lock: it goes when the last process that shares the descriptor exits, however it
     ends, so a launcher passes it to the services that write the folder. A folder this call created and nothing
     else wrote into (a start that failed) is removed again.
+
+    With `service` ("learner" or "curriculum") the lock is that service's own (`SERVICE_LOCKS`): a second learner
+    pointed at a folder whose learner lives is refused the same way, while the learner and the curriculum of one run
+    share the folder (as compose starts them).
     """
+    if service is not None and service not in SERVICE_LOCKS:
+        raise ValueError(f"service = {service!r}; allowed: {', '.join(SERVICE_LOCKS)} or None (the whole run)")
+    lock_name = RUN_LOCK if service is None else SERVICE_LOCKS[service]
     created = not path.exists()
     path.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path / RUN_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = os.open(path / lock_name, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         if not take_flock(fd):
-            holder = lock_holder(path / RUN_LOCK) or {}
+            holder = lock_holder(path / lock_name) or {}
             who = f"pid {holder['pid']} on {holder.get('host')}" if holder.get("pid") else "another process"
+            writer = "run" if service is None else service
             raise RunFolderBusyError(
-                f"{path} is being written by another run ({who}): wait for it to end, or stop it (Ctrl-C or "
+                f"{path} is being written by another {writer} ({who}): wait for it to end, or stop it (Ctrl-C or "
                 "SIGTERM keeps its checkpoint) and continue it with --resume"
             )
         os.ftruncate(fd, 0)
@@ -425,8 +437,8 @@ def holding_run_folder(path: Path) -> Iterator[int]:
         os.pwrite(fd, holder_text.encode(), 0)
         yield fd
     finally:
-        if created and [entry.name for entry in path.iterdir()] == [RUN_LOCK]:
-            (path / RUN_LOCK).unlink()
+        if created and [entry.name for entry in path.iterdir()] == [lock_name]:
+            (path / lock_name).unlink()
             path.rmdir()
         os.close(fd)
 

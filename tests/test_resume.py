@@ -369,6 +369,32 @@ def test_a_run_folder_has_one_writer_and_the_lock_goes_with_its_process(processe
         pass
 
 
+def test_one_learner_and_one_curriculum_per_folder_however_they_were_started(tmp_path):
+    """A learner or curriculum started by hand (or a second compose project) on a folder whose own service lives
+    would interleave its checkpoints with the living one's: it is refused before it writes, naming the holder; the
+    learner and the curriculum of one run share the folder, and `dcrl train`'s run lock sits beside them."""
+    from dcrl.runs import SERVICE_LOCKS, RunFolderBusyError, holding_run_folder, lock_holder
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(RunConfig(env_id="FetchReach-v4").to_dict()))
+    with holding_run_folder(run, "learner"), holding_run_folder(run, "curriculum"), holding_run_folder(run):
+        assert lock_holder(run / SERVICE_LOCKS["learner"])["pid"] == os.getpid()
+        for service in ("learner", "curriculum"):
+            with pytest.raises(RunFolderBusyError, match=rf"another {service} \(pid {os.getpid()} on "):
+                with holding_run_folder(run, service):
+                    pass
+        learner = CliRunner().invoke(app, ["learner", "--resume", "--run-dir", str(run)])
+        assert learner.exit_code == 2 and f"another learner (pid {os.getpid()}" in learner.output, learner.output
+        assert not (run / "metrics.csv").exists() and not (run / "checkpoints").exists()  # refused before writing
+        curriculum = CliRunner().invoke(app, ["curriculum", "--resume", "--run-dir", str(run)])
+        assert curriculum.exit_code == 2 and "another curriculum (pid" in curriculum.output, curriculum.output
+    assert all(lock_holder(run / name) is None for name in SERVICE_LOCKS.values())
+    with pytest.raises(ValueError, match="allowed: learner, curriculum"):
+        with holding_run_folder(run, "actor"):  # type: ignore[arg-type]
+            pass
+
+
 def test_the_services_of_a_distributed_run_hold_its_folder_while_they_live(tmp_path):
     """The launcher passes the folder's lock to the services it starts: a learner still writing its checkpoint after
     its launcher died (SIGKILL) keeps the folder held, and the kernel frees it with the last of them."""
