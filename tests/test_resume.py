@@ -381,18 +381,17 @@ def test_one_learner_and_one_curriculum_per_folder_however_they_were_started(tmp
     with holding_run_folder(run, "learner"), holding_run_folder(run, "curriculum"), holding_run_folder(run):
         assert lock_holder(run / SERVICE_LOCKS["learner"])["pid"] == os.getpid()
         for service in ("learner", "curriculum"):
-            with pytest.raises(RunFolderBusyError, match=rf"another {service} \(pid {os.getpid()} on "):
-                with holding_run_folder(run, service):
-                    pass
+            busy = rf"another {service} \(pid {os.getpid()} on "
+            with pytest.raises(RunFolderBusyError, match=busy), holding_run_folder(run, service):
+                pass
         learner = CliRunner().invoke(app, ["learner", "--resume", "--run-dir", str(run)])
         assert learner.exit_code == 2 and f"another learner (pid {os.getpid()}" in learner.output, learner.output
         assert not (run / "metrics.csv").exists() and not (run / "checkpoints").exists()  # refused before writing
         curriculum = CliRunner().invoke(app, ["curriculum", "--resume", "--run-dir", str(run)])
         assert curriculum.exit_code == 2 and "another curriculum (pid" in curriculum.output, curriculum.output
     assert all(lock_holder(run / name) is None for name in SERVICE_LOCKS.values())
-    with pytest.raises(ValueError, match="allowed: learner, curriculum"):
-        with holding_run_folder(run, "actor"):  # type: ignore[arg-type]
-            pass
+    with pytest.raises(ValueError, match="allowed: learner, curriculum"), holding_run_folder(run, "actor"):  # type: ignore[arg-type]
+        pass
 
 
 def test_the_services_of_a_distributed_run_hold_its_folder_while_they_live(tmp_path):
