@@ -260,9 +260,15 @@ class CherConfig:
     )
     lambda_base: float = setting(
         1.0001,
-        "lambda = base ^ (updates this epoch) weighs proximity against diversity.",
+        "lambda = base ^ (batches since lambda restarted) weighs proximity against diversity.",
         number_at_least(1),
         flag="--cher-lambda-base",
+    )
+    lambda_restart_batches: int = setting(
+        2000,
+        "Batches after which lambda restarts from 1: the authors' epoch of 50 cycles x 40 updates.",
+        integer_at_least(1),
+        flag="--cher-lambda-restart",
     )
 
 

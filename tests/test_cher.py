@@ -119,6 +119,15 @@ def test_lambda_is_one_at_the_start_of_an_epoch_and_grows_geometrically():
     np.testing.assert_allclose(cher_lambda(np.array([0, 1, 2]), OFFICIAL_BASE), [1.0, 1.0001, 1.0001**2], rtol=1e-15)
 
 
+def test_lambda_restarts_from_one_every_epoch_of_batches_whatever_the_evaluations():
+    """The authors restart lambda each epoch (2,000 batches); it follows the batches, not the test schedule."""
+    parameters = dataclasses.replace(official(), lambda_base=2.0, lambda_restart_batches=4)
+    assert [parameters.lam(b) for b in range(10)] == [1.0, 2.0, 4.0, 8.0, 1.0, 2.0, 4.0, 8.0, 1.0, 2.0]
+    assert official().lam(1999) == pytest.approx(1.0001**1999) and official().lam(2000) == 1.0
+    with pytest.raises(ValueError, match="batch_number"):
+        parameters.lam(-1)
+
+
 @pytest.mark.parametrize("step", [-1, 1.5, True])
 def test_lambda_refuses_a_step_that_is_not_a_count(step):
     with pytest.raises(ValueError, match="learning_step"):
@@ -228,7 +237,7 @@ def test_paper_size_selection_picks_distinct_candidates_in_every_group():
     rng = np.random.default_rng(0)
     goals = rng.normal(size=(64, 128, 3)).astype(np.float32)
     achieved = (goals + 0.05 * rng.normal(size=goals.shape)).astype(np.float32)
-    picked = official().select(goals, achieved, learning_step=100, rng=rng)
+    picked = official().select(goals, achieved, batch_number=100, rng=rng)
     assert picked.shape == (64, 64)
     assert ((picked >= 0) & (picked < 128)).all()
     assert all(len(set(row)) == 64 for row in picked)
@@ -327,7 +336,7 @@ def test_the_configs_defaults_are_the_official_sizes_and_schedule():
     parameters = official()
     assert (parameters.candidates_per_group, parameters.picks_per_group, parameters.samples_per_pick) == (128, 64, 3)
     assert parameters.lam(0) == 1.0
-    assert parameters.lam(2000) == cher_lambda(2000, OFFICIAL_BASE)
+    assert parameters.lam(1999) == cher_lambda(1999, OFFICIAL_BASE) and parameters.lam(2000) == 1.0  # an epoch
     assert parameters.groups_for(4096) == 64
     with pytest.raises(ValueError, match="multiple"):
         parameters.groups_for(100)
@@ -343,6 +352,7 @@ def test_the_configs_defaults_are_the_official_sizes_and_schedule():
         ({"samples_per_pick": 0}, "samples_per_pick"),
         ({"candidates_per_group": 8, "picks_per_group": 7, "samples_per_pick": 3}, "samples_per_pick - 1"),
         ({"lambda_base": 0.0}, "lambda_base"),
+        ({"lambda_restart_batches": 0}, "lambda_restart_batches"),
     ],
 )
 def test_parameters_refuse_impossible_sizes(fields, match):

@@ -103,6 +103,7 @@ def test_the_baselines_settings_default_to_their_authors_values() -> None:
         3,
         1.0001,
     )
+    assert cher.lambda_restart_batches == 50 * 40  # the authors' epoch: 50 cycles of 40 updates
     assert (mep.components, mep.temperature) == (3, 1.0)
 
 
@@ -237,11 +238,29 @@ def test_cher_batches_are_selected_from_twice_as_many_candidates_and_count_only_
         learner.add_episode(push_episode(rng))
     batches = learner.sample_batches(3)
     assert [len(b) for b in batches] == [64, 64, 64]  # batch_size, however many candidates were looked at
-    assert learner.learning_step == 3
+    assert learner.batches_sampled == 3
     learner.update_many(2)
-    assert learner.samples_drawn == 2 * 64
-    learner.start_epoch()
-    assert learner.learning_step == 0
+    assert learner.samples_drawn == 2 * 64 and learner.batches_sampled == 5  # lambda's schedule follows them
+    resumed = Learner(config, reward_fn)
+    resumed.load_state_dict(learner.state_dict())
+    assert resumed.batches_sampled == 5
+
+
+def test_an_evaluation_does_not_restart_chers_lambda() -> None:
+    """The authors' lambda restarts every 2,000 batches (their epoch); tests every 20,000 env steps must not make it
+    restart every 500 updates, as it did when an evaluation closed CHER's epoch."""
+    from dcrl.services.learner.loop import TrainingLoop
+
+    loop = TrainingLoop(config_of(Strategy.CHER).resolved(), None)
+    try:
+        rng = np.random.default_rng(4)
+        for _ in range(4):
+            loop.insert(push_episode(rng), 0)
+        loop.train(3)
+        loop.close_epoch(0.0)
+        assert loop.learner.batches_sampled == 3
+    finally:
+        loop.close()
 
 
 def test_cher_needs_a_batch_of_whole_groups() -> None:

@@ -27,6 +27,9 @@ relabeling) and achieved goals ag:
   reward is computed from). For a relabeled transition that is the distance still to go to the future achieved goal.
 - lambda = (1 + 1e-4) ** learning_step, with learning_step counting the batches selected since the start of the
   epoch (the official program resets it each epoch): with 50 cycles of 40 updates it rises from 1 to about 1.22.
+  Here the restart comes every `lambda_restart_batches` (2,000) batches, so the schedule is the authors' whatever
+  the evaluation interval (an epoch of the paper preset's updates is also 2,000: each stands for one update of
+  every worker).
 
 "Lazier than lazy greedy": each of the picks draws samples_per_pick (3) candidates uniformly without replacement
 from those not yet picked and keeps the one of highest score (the first drawn among equal scores).
@@ -265,10 +268,17 @@ class CherParameters:
     picks_per_group: int
     samples_per_pick: int
     lambda_base: float
+    lambda_restart_batches: int = 2000
 
     @classmethod
     def from_config(cls, config: CherConfig) -> CherParameters:
-        return cls(config.candidates_per_group, config.picks_per_group, config.samples_per_pick, config.lambda_base)
+        return cls(
+            config.candidates_per_group,
+            config.picks_per_group,
+            config.samples_per_pick,
+            config.lambda_base,
+            config.lambda_restart_batches,
+        )
 
     def __post_init__(self) -> None:
         if self.candidates_per_group < 2:
@@ -288,6 +298,8 @@ class CherParameters:
             )
         if not (math.isfinite(self.lambda_base) and self.lambda_base > 0):
             raise ValueError(f"lambda_base must be finite and > 0, got {self.lambda_base}")
+        if self.lambda_restart_batches < 1:
+            raise ValueError(f"lambda_restart_batches must be >= 1, got {self.lambda_restart_batches}")
 
     def groups_for(self, batch_size: int) -> int:
         """How many groups make a batch of batch_size transitions (it must be a multiple of picks_per_group)."""
@@ -298,12 +310,15 @@ class CherParameters:
             )
         return batch_size // self.picks_per_group
 
-    def lam(self, learning_step: int) -> float:
-        """lambda for the batch selected at learning_step (counted from 0 each epoch)."""
-        return cher_lambda(learning_step, self.lambda_base)
+    def lam(self, batch_number: int) -> float:
+        """lambda for the batch_number-th batch selected since the run began (from 0): the schedule restarts from 1
+        every lambda_restart_batches batches, as the authors' restarts every epoch."""
+        if batch_number < 0:
+            raise ValueError(f"batch_number must be >= 0, got {batch_number}")
+        return cher_lambda(batch_number % self.lambda_restart_batches, self.lambda_base)
 
     def select(
-        self, goals: np.ndarray, achieved_goals: np.ndarray, learning_step: int, rng: np.random.Generator
+        self, goals: np.ndarray, achieved_goals: np.ndarray, batch_number: int, rng: np.random.Generator
     ) -> np.ndarray:
         """select_cher_indices with these sizes; goals must hold candidates_per_group candidates per group."""
         goals = np.asarray(goals)
@@ -313,5 +328,5 @@ class CherParameters:
                 f"got {goals.shape}"
             )
         return select_cher_indices(
-            goals, achieved_goals, self.picks_per_group, self.lam(learning_step), rng, self.samples_per_pick
+            goals, achieved_goals, self.picks_per_group, self.lam(batch_number), rng, self.samples_per_pick
         )

@@ -68,7 +68,7 @@ class Learner:
         )
         cher = self.config.cher
         self.selection = CherParameters.from_config(cher) if curriculum.strategy is Strategy.CHER else None
-        self.learning_step = 0  # batches drawn since the epoch began: CHER's lambda schedule restarts each epoch
+        self.batches_sampled = 0  # since the run began: CHER's lambda schedule follows it
         self.samples_drawn = 0
         self.snapshots_taken = 0
 
@@ -86,14 +86,14 @@ class Learner:
 
     def use_curriculum(self, state: CurriculumState) -> None:
         """Take what the curriculum's latest message holds for the learner: DCRL's augmentation goals, MEP's
-        trajectory density (every stored episode is scored anew under it); other payloads hold nothing for it."""
+        trajectory density (every stored episode is scored anew under a new one); other payloads hold nothing for it."""
         payload = state.payload
         if isinstance(payload, DensityGoals):
             self.set_augmentation_goals(payload.augmentation_goals)
         elif isinstance(payload, TrajectoryDensity) and self.priorities is not None and len(payload.weights):
-            self.priorities.set_model(payload)
             stored = self.buffer.episodes_stored
-            if stored:
+            # The serial trainer hands over the curriculum's state every round: score again only after a new fit.
+            if self.priorities.set_model(payload) and stored:
                 self.priorities.score(np.arange(stored), trajectory_features(self.buffer.achieved_goal[:stored]))
 
     @property
@@ -102,10 +102,6 @@ class Learner:
         if self.priorities is None or not self.priorities.has_model:
             return 0
         return self.buffer.episodes_stored
-
-    def start_epoch(self) -> None:
-        """A new epoch begins (after an evaluation): CHER's lambda starts again from 1."""
-        self.learning_step = 0
 
     def set_augmentation_goals(self, goals: np.ndarray) -> None:
         """Replace the goals of transition augmentation with the curriculum's B_ag u B_aug (M, goal_dim)."""
@@ -131,8 +127,8 @@ class Learner:
         if len(self.buffer) == 0:
             raise RuntimeError("the learner has no transitions yet: add episodes before sampling or updating")
         probability = self.priorities.probabilities(self.buffer.episodes_stored) if self.priorities else None
-        first_step = self.learning_step
-        self.learning_step += n
+        first_batch = self.batches_sampled
+        self.batches_sampled += n
         if self.selection is not None:
             return sample_selected_chunk(
                 self.buffer,
@@ -140,7 +136,7 @@ class Learner:
                 self.config.ddpg.batch_size,
                 self.config.replay.relabel_probability,
                 self.selection,
-                first_step,
+                first_batch,
                 self.reward_fn,
                 self.rng,
                 probability,
@@ -209,7 +205,7 @@ class Learner:
             "samples_drawn": self.samples_drawn,
             "snapshots_taken": self.snapshots_taken,
             "augmentation_goals": torch.from_numpy(self.augmentation_goals),
-            "learning_step": self.learning_step,
+            "batches_sampled": self.batches_sampled,
             "priorities": arrays_to_tensors(self.priorities.state_dict()) if self.priorities is not None else None,
             "replay": self.buffer.state_dict() if include_replay else None,
         }
@@ -234,7 +230,8 @@ class Learner:
         self.samples_drawn = int(state["samples_drawn"])
         self.snapshots_taken = int(state["snapshots_taken"])
         self.augmentation_goals = state["augmentation_goals"].numpy().copy()
-        self.learning_step = int(state.get("learning_step", 0))  # absent from checkpoints before CHER
+        # Older checkpoints counted batches since the last evaluation ("learning_step"): lambda's phase only.
+        self.batches_sampled = int(state.get("batches_sampled", state.get("learning_step", 0)))
         if self.priorities is not None and state.get("priorities") is not None:
             self.priorities.load_state_dict(tensors_to_arrays(state["priorities"]))
         if state["replay"] is not None:

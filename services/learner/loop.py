@@ -119,7 +119,6 @@ class TrainingLoop:
         )
         self.last_eval_steps = self.env_steps
         self.tally = EpochTally()
-        self.learner.start_epoch()
         if self.run_folder is not None:
             self.run_folder.log_epoch(metrics)
         return metrics

@@ -247,7 +247,7 @@ def sample_selected_chunk(
     batch_size: int,
     relabel_probability: float,
     selection: CherParameters,
-    first_learning_step: int,
+    first_batch_number: int,
     reward_fn: RewardFunction,
     rng: np.random.Generator,
     episode_probability: np.ndarray | None = None,
@@ -257,7 +257,7 @@ def sample_selected_chunk(
 
     Batch b is batch_size / picks_per_group independent groups, each picks_per_group transitions out of
     candidates_per_group candidates drawn and relabeled as `sample_her_batch` draws them; its selection weighs
-    proximity by lambda at learning step `first_learning_step + b`. The rewards are computed for the kept
+    proximity by lambda of batch number `first_batch_number + b`. The rewards are computed for the kept
     transitions only. Only kept transitions count as samples for the samples-per-insert ratio: the candidates that
     are looked at and dropped are the selection's cost, not training samples.
     """
@@ -273,7 +273,7 @@ def sample_selected_chunk(
     achieved_groups = achieved.reshape(batches, groups_per_batch, candidates, goal_dim)
     kept = np.empty((batches, groups_per_batch, selection.picks_per_group), dtype=np.int64)
     for b in range(batches):  # lambda is one number per batch; each call is vectorized over the batch's groups
-        kept[b] = selection.select(goal_groups[b], achieved_groups[b], first_learning_step + b, rng)
+        kept[b] = selection.select(goal_groups[b], achieved_groups[b], first_batch_number + b, rng)
     rows = (np.arange(groups).reshape(batches, groups_per_batch, 1) * candidates + kept).ravel()
     return gather_transitions(buffer, episode[rows], step[rows], goal[rows], reward_fn)
 
