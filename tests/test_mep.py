@@ -289,10 +289,19 @@ def test_set_model_takes_any_value_with_the_mixture_arrays():
         precisions_cholesky=np.eye(2, dtype=np.float32)[None],
     )
     priorities = EpisodePriorities(capacity=3)
-    priorities.set_model(message)
+    assert priorities.set_model(message)
     assert isinstance(priorities.params, GaussianMixtureParameters) and priorities.params.means.dtype == np.float64
     priorities.score(np.arange(3), np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
     np.testing.assert_allclose(priorities.probabilities(3), rank_priorities(-np.array([0.0, 1.0, 4.0])))
+    # The curriculum repeats its mixture in every message until the next fit: the same one again keeps the scores
+    # (no rescoring of the whole replay each round), a changed one drops them.
+    again = types.SimpleNamespace(**{name: getattr(message, name).copy() for name in vars(message)})
+    assert not priorities.set_model(again)
+    np.testing.assert_allclose(priorities.probabilities(3), rank_priorities(-np.array([0.0, 1.0, 4.0])))
+    again.means = again.means + np.float32(0.5)
+    assert priorities.set_model(again)
+    with pytest.raises(ValueError, match="score every stored episode"):
+        priorities.probabilities(3)
     with pytest.raises(ValueError, match="lacks log_offsets"):
         priorities.set_model(types.SimpleNamespace(weights=1, means=2, precisions_cholesky=3))
 

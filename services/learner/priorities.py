@@ -160,8 +160,10 @@ class EpisodePriorities:
     def has_model(self) -> bool:
         return self._params is not None
 
-    def set_model(self, params: GaussianMixtureParameters | MixtureArrays) -> None:
-        """Adopt a new mixture; every slot must then be scored again under it (see the class docstring).
+    def set_model(self, params: GaussianMixtureParameters | MixtureArrays) -> bool:
+        """Adopt a new mixture; every slot must then be scored again under it (see the class docstring). True when
+        it is new; False (nothing changes, nothing to score again) when it equals the mixture already held, as the
+        curriculum's every message repeats it until the next fit.
 
         Any value with the four arrays will do (such as a wire message holding them in float32); it is checked and
         converted to float64 `GaussianMixtureParameters` once here, not at every score.
@@ -174,9 +176,15 @@ class EpisodePriorities:
                     f"{type(params).__name__} lacks {', '.join(missing)}"
                 )
             params = GaussianMixtureParameters(**{name: getattr(params, name) for name in MIXTURE_FIELDS})
+        held = self._params
+        if held is not None and all(
+            np.array_equal(getattr(held, name), getattr(params, name)) for name in MIXTURE_FIELDS
+        ):
+            return False
         self._params = params
         self._scored[:] = False
         self._dirty = True
+        return True
 
     def score(self, slot_indices: np.ndarray, features: np.ndarray) -> None:
         """Store the log-density of each slot's trajectory features (n, D) under the current mixture.
