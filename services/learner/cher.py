@@ -268,7 +268,7 @@ class CherParameters:
     picks_per_group: int
     samples_per_pick: int
     lambda_base: float
-    lambda_restart_batches: int = 2000
+    lambda_restart_batches: int
 
     @classmethod
     def from_config(cls, config: CherConfig) -> CherParameters:
