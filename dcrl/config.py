@@ -69,6 +69,15 @@ class Ranking(enum.StrEnum):
     DENSITY = "density"  # Ours_D: desired-goal density, Eq. 5
 
 
+class Precision(enum.StrEnum):
+    """The number format of the learner's matrix products; weights, Adam state, normalizers and losses stay fp32."""
+
+    FP32 = "fp32"
+    BF16 = "bf16"  # autocast to bfloat16: CPUs with avx512_bf16 or AMX, GPUs of compute capability 8 and up
+    TF32 = "tf32"  # CUDA only: fp32 matmuls on TensorFloat-32 tensor cores
+    AUTO = "auto"  # bf16 where the learner's device supports it, else fp32
+
+
 class BandwidthRule(enum.StrEnum):
     """A rule of thumb for the KDE bandwidth, resolved at each refit from the number and dimension of the goals."""
 
@@ -95,6 +104,14 @@ class DDPGConfig:
     target_update_interval: int = setting(40, "Updates between target-network updates.", integer_at_least(1))
     """baselines applies target <- polyak target + (1 - polyak) online once per cycle of 40 updates, the timing
     polyak 0.95 was tuned for; 1 updates after every step."""
+    precision: Precision = setting(
+        Precision.FP32,
+        "The learner's matmul precision: fp32, bf16, tf32 (CUDA) or auto (bf16 where supported, else fp32).",
+        one_of(Precision),
+    )
+    """Only the hidden layers' products change: each network's output layer, the targets, the losses, the
+    weights and Adam's state stay fp32 (dcrl/agent/networks.py), so checkpoints are fp32 and a run may change
+    precision when it resumes. `resolved` writes the precision in force into config.json."""
 
 
 @dataclass(frozen=True)
@@ -405,11 +422,13 @@ class RunConfig:
         if threads is None:
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
             threads = max(1, cores - self.actor.n_actors) if actors_share_machine else cores
+        device = _resolve_device(self.device)
         return dataclasses.replace(
             self,
+            ddpg=dataclasses.replace(self.ddpg, precision=resolve_precision(self.ddpg.precision, device)),
             curriculum=dataclasses.replace(self.curriculum, alpha=self.alpha),
             torch_threads=threads,
-            device=_resolve_device(self.device),
+            device=device,
         )
 
     def check_device(self) -> None:
@@ -476,6 +495,60 @@ def _resolve_device(device: str) -> str:
     import torch  # here, not at the top: the launcher and the config tools need no torch until a learner does
 
     return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def resolve_precision(precision: Precision, device: str) -> Precision:
+    """The precision `precision` stands for on `device` of this machine; one the device lacks is a ConfigError.
+
+    `auto` is bf16 where the device computes it natively, else fp32: a CPU without bf16 instructions would emulate
+    it, slower than fp32.
+    """
+    precision = Precision(precision)
+    if precision is Precision.FP32:
+        return precision
+    on_cuda = device.startswith("cuda")
+    if precision is Precision.TF32:
+        if not on_cuda:
+            raise ConfigError(
+                f"ddpg.precision = tf32 on device {device}; allowed there: fp32, bf16, auto (tf32 is CUDA's)"
+            )
+        return precision
+    supported, where = _bf16_support(device)
+    if precision is Precision.AUTO:
+        return Precision.BF16 if supported else Precision.FP32
+    if not supported:
+        raise ConfigError(f"ddpg.precision = bf16, but {where}; allowed here: fp32 or auto")
+    return precision
+
+
+def _bf16_support(device: str) -> tuple[bool, str]:
+    """Whether `device` computes bf16 matmuls natively, and where not, why not in words."""
+    import torch
+
+    if device.startswith("cuda"):
+        index = int(device.partition(":")[2] or 0)
+        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
+            return False, f"torch sees no GPU {device}"
+        major, minor = torch.cuda.get_device_capability(index)
+        if major < 8:
+            return False, f"{device} has compute capability {major}.{minor}, bf16 needs 8.0 or more"
+        return True, ""
+    flags = cpu_flags()
+    if flags & {"avx512_bf16", "amx_bf16"}:
+        return True, ""
+    return False, "this CPU has neither avx512_bf16 nor amx_bf16 (/proc/cpuinfo flags)"
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (Linux x86); empty where there is no such file."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.partition(":")[2].split())
+    return set()
 
 
 def shown_defaults() -> dict[str, str]:

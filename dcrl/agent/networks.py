@@ -10,14 +10,33 @@ MAX_ACTION = 1.0
 """Actions are in [-1, 1] for every Fetch task: the actor's tanh output is scaled by this."""
 
 
-def _mlp(input_dim: int, output_dim: int, hidden_size: int, hidden_layers: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    width = input_dim
-    for _ in range(hidden_layers):
-        layers += [nn.Linear(width, hidden_size), nn.ReLU()]
-        width = hidden_size
-    layers.append(nn.Linear(width, output_dim))
-    return nn.Sequential(*layers)
+class MLP(nn.Sequential):
+    """Linear-ReLU hidden layers and a linear output layer that always computes in fp32.
+
+    Under a bf16 autocast (`ddpg.precision`) the hidden layers' products, nearly all the work, run in bf16, while the
+    output layer takes their features as fp32 with autocast off: a Q value near -50 in bf16 would be rounded to a
+    step of 0.25, coarser than the TD errors the critic learns from. Without autocast this is plain nn.Sequential.
+    """
+
+    def __init__(self, input_dim: int, output_dim: int, hidden_size: int, hidden_layers: int) -> None:
+        layers: list[nn.Module] = []
+        width = input_dim
+        for _ in range(hidden_layers):
+            layers += [nn.Linear(width, hidden_size), nn.ReLU()]
+            width = hidden_size
+        layers.append(nn.Linear(width, output_dim))
+        super().__init__(*layers)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        *hidden, output = self
+        features = inputs
+        for layer in hidden:
+            features = layer(features)
+        device_type = features.device.type
+        if torch.is_autocast_enabled(device_type):
+            with torch.autocast(device_type, enabled=False):
+                return output(features.float())
+        return output(features)
 
 
 def init_weights(module: nn.Module, generator: torch.Generator) -> None:
@@ -45,7 +64,7 @@ class Actor(nn.Module):
     ) -> None:
         super().__init__()
         self.max_action = max_action
-        self.net = _mlp(observation_dim + goal_dim, action_dim, hidden_size, hidden_layers)
+        self.net = MLP(observation_dim + goal_dim, action_dim, hidden_size, hidden_layers)
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.max_action * torch.tanh(self.net(torch.cat((observation, goal), dim=-1)))
@@ -65,7 +84,7 @@ class Critic(nn.Module):
     ) -> None:
         super().__init__()
         self.max_action = max_action
-        self.net = _mlp(observation_dim + goal_dim + action_dim, 1, hidden_size, hidden_layers)
+        self.net = MLP(observation_dim + goal_dim + action_dim, 1, hidden_size, hidden_layers)
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q values of shape (B,)."""

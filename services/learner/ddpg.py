@@ -11,6 +11,9 @@
   0.95. `target_update_interval = 1` is the per-update (Lillicrap et al.) variant, one setting away.
 - Observation and goal normalizers are part of the model: they are updated from the new episodes (see
   `update_normalizers`), saved with it and published with the actor's weights.
+- Precision (`ddpg.precision`): under bf16 the forward passes of a gradient step run in a bf16 autocast, so the
+  hidden layers' matrix products (and their backward) compute in bf16; each network's output layer, the targets, the
+  losses, the weights and Adam's state stay fp32 (`MLP`). Acting and snapshots are always fp32.
 - Device: networks, optimizers, the normalizers' mean and std and the batches live on `device` (the CPU or a GPU).
   A gradient step never waits for the device: `train_step` returns its losses as a device tensor that the caller
   sums, and only the caller's one `tolist` per bulk of updates, a snapshot or a checkpoint copies to the host.
@@ -18,6 +21,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -27,7 +31,7 @@ import torch
 
 from dcrl.agent.networks import MAX_ACTION, Actor, Critic, init_weights, weights_to_numpy
 from dcrl.agent.normalizer import RunningNormalizer
-from dcrl.config import DDPGConfig
+from dcrl.config import DDPGConfig, Precision, resolve_precision
 from dcrl.data import Episode, PolicySnapshot
 from dcrl.envs import TaskSpec
 
@@ -90,6 +94,11 @@ class DDPG:
         self.clip_return = 1.0 / (1.0 - config.gamma)
         self.updates = 0
         self.device = torch.device(device)
+        self.precision = resolve_precision(config.precision, str(self.device))
+        if self.precision is Precision.TF32:
+            # Process-wide, like every torch matmul setting: the learner's process does nothing else.
+            torch.backends.cuda.matmul.allow_tf32 = True
+            torch.backends.cudnn.allow_tf32 = True
 
         dims = (task.observation_dim, task.goal_dim, task.action_dim, config.hidden_size, config.hidden_layers)
         generator = torch.Generator().manual_seed(seed)
@@ -166,14 +175,17 @@ class DDPG:
         action = batch.action
         reward = batch.reward
 
-        with torch.no_grad():
-            next_q = self.target_critic(next_observation, goal, self.target_actor(next_observation, goal))
-            target_q = torch.clamp_(reward + self.config.gamma * next_q, -self.clip_return, 0.0)
-        q = self.critic(observation, goal, action)
+        # One autocast region for all forward passes, so each weight is cast to bf16 once per step; the backward
+        # passes run outside it, as torch's autocast asks.
+        with self.forward_precision():
+            with torch.no_grad():
+                next_q = self.target_critic(next_observation, goal, self.target_actor(next_observation, goal))
+                target_q = torch.clamp_(reward + self.config.gamma * next_q, -self.clip_return, 0.0)
+            q = self.critic(observation, goal, action)
+            policy_action = self.actor(observation, goal)
+            policy_q = self.critic(observation, goal, policy_action)
         critic_loss = torch.mean(torch.square(q - target_q))
-
-        policy_action = self.actor(observation, goal)
-        actor_loss = -torch.mean(self.critic(observation, goal, policy_action)) + self.config.action_l2 * torch.mean(
+        actor_loss = -torch.mean(policy_q) + self.config.action_l2 * torch.mean(
             torch.square(policy_action / MAX_ACTION)
         )
 
@@ -190,6 +202,12 @@ class DDPG:
         if self.updates % self.target_update_interval == 0:
             self.update_target_networks()
         return torch.stack((critic_loss.detach(), actor_loss.detach(), q.detach().mean()))
+
+    def forward_precision(self) -> contextlib.AbstractContextManager[object]:
+        """The context the forward passes of a gradient step run in: a bf16 autocast under bf16, else nothing."""
+        if self.precision is Precision.BF16:
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     @torch.no_grad()
     def update_target_networks(self) -> None:
