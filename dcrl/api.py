@@ -44,10 +44,10 @@ LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s"
 SERIAL_LOG = "serial.log"
 LAUNCHER_LOG = "launcher.log"
 
-RESUME_MAY_CHANGE = ("schedule.total_env_steps", "device")
-"""What a resumed run may change in its own config.json: a further step budget, and the learner's device
-(checkpoints hold host tensors, so a run started on a GPU continues on a CPU). `dcrl train --resume` takes the flags
-of these settings only."""
+RESUME_MAY_CHANGE = ("schedule.total_env_steps", "device", "ddpg.precision")
+"""What a resumed run may change in its own config.json: a further step budget, the learner's device (checkpoints
+hold host tensors, so a run started on a GPU continues on a CPU) and its precision (checkpoints hold fp32 weights and
+optimizer state whatever the precision was). `dcrl train --resume` takes the flags of these settings only."""
 
 RESUME_MAY_DIFFER = (*RESUME_MAY_CHANGE, "run_dir")
 """The settings in which the config given to a resume may differ from the run's config.json

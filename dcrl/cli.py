@@ -25,7 +25,7 @@ from typer.models import ParamMeta
 
 from dcrl import api
 from dcrl.config import RunConfig, shown_defaults
-from dcrl.errors import ConfigError
+from dcrl.errors import ConfigError, not_a_readable_file
 from dcrl.experiment import experiment_app
 from dcrl.presets import DEFAULT_PRESET, merge_settings, preset_names
 from dcrl.runs import LEARNER_CHECKPOINT, SERIAL_CHECKPOINT, trained_serially
@@ -143,8 +143,9 @@ def as_overrides(given: GivenSettings) -> dict[str, Any]:
 
 
 def load_config_file(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist")
+    problem = not_a_readable_file("config file", path, "pass a TOML or JSON file of settings with --config")
+    if problem is not None:
+        raise ConfigError(problem)
     text = path.read_text()
     try:
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
@@ -196,8 +197,8 @@ def train(
     resume: Annotated[
         Path | None,
         typer.Option(
-            help="Continue the stopped run in this folder with its own config.json (only --steps and --device may "
-            "change). Default: none: a new run."
+            help="Continue the stopped run in this folder with its own config.json (only --steps, --device and "
+            "--precision may change). Default: none: a new run."
         ),
     ] = None,
     overwrite: Annotated[
@@ -234,7 +235,8 @@ def train(
             refused.append("--overwrite")
         if refused:
             raise fail(
-                f"--resume continues a run with its own config.json; it takes only --steps and --device, not {refused}"
+                f"--resume continues a run with its own config.json; it takes only --steps, --device and --precision, "
+                f"not {refused}"
             )
     try:
         if resume is not None:
@@ -264,8 +266,8 @@ def train(
 
 
 RESUME_MAY_CHANGE = api.RESUME_MAY_CHANGE
-"""What --resume takes on top of the run's own config.json: a further step budget, and the learner's device; the
-API's rule (`dcrl.api.train(..., resume=True)` checks it again)."""
+"""What --resume takes on top of the run's own config.json: a further step budget, the learner's device and its
+precision; the API's rule (`dcrl.api.train(..., resume=True)` checks it again)."""
 
 
 def resumed_config(run_dir: Path, overrides: dict[str, Any]) -> RunConfig:

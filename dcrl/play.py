@@ -35,6 +35,7 @@ then not give way to OSMesa.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import os
 import re
 import subprocess
@@ -170,7 +171,7 @@ def check_learner_config(learner: dict[str, Any], config: RunConfig, path: Path)
         raise PlayError(f"{path} has no valid config of its learner: {first_line(error)}") from None
     if saved.env_id != config.env_id:
         raise PlayError(f"{path} is a checkpoint of {saved.env_id}; the run plays {config.env_id}")
-    if saved.ddpg != config.ddpg:
+    if dataclasses.replace(saved.ddpg, precision=config.ddpg.precision) != config.ddpg:  # any precision plays
         raise PlayError(f"{path} was saved with ddpg = {saved.ddpg}; the run has {config.ddpg}")
 
 

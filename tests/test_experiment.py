@@ -259,12 +259,12 @@ def test_an_unfinished_run_with_its_checkpoint_resumes_to_the_grids_budget(tmp_p
     assert decision.action is Action.RESUME and decision.reason == "at 200/400 env steps"
     command = train_command(decision, folder, CONFIG, True, tmp_path / "c.json")
     assert command == [sys.executable, "-m", "dcrl", "train", "--serial", "--resume", str(folder),
-                       "--steps", "400", "--device", "auto"]  # fmt: skip
+                       "--steps", "400", "--device", "auto", "--precision", "fp32"]  # fmt: skip
     # A grid whose budget was raised continues a run that its own config.json says is done.
     longer = dataclasses.replace(CONFIG, schedule=dataclasses.replace(CONFIG.schedule, total_env_steps=800))
     done = write_folder(tmp_path / "done", CONFIG, [100, 200, 300, 400], checkpoint="resume.pt")
     assert decision_of(done, longer).action is Action.RESUME
-    assert train_command(decision_of(done, longer), done, longer, True, tmp_path / "c")[-3] == "800"
+    assert train_command(decision_of(done, longer), done, longer, True, tmp_path / "c")[-5] == "800"
 
 
 def test_a_distributed_run_resumes_from_the_learners_checkpoint(tmp_path):
@@ -360,7 +360,7 @@ def test_dcrl_experiment_and_a_resume_compare_through_the_one_function_each_with
     assert calls == [GRID_MAY_DIFFER, RESUME_MAY_DIFFER]
     # The grid lets threads differ (the queue picks them per machine); a resume keeps the run's own.
     assert set(GRID_MAY_DIFFER) - set(RESUME_MAY_DIFFER) == {"torch_threads"}
-    assert set(RESUME_MAY_DIFFER) == {"schedule.total_env_steps", "device", "run_dir"}
+    assert set(RESUME_MAY_DIFFER) == {"schedule.total_env_steps", "device", "ddpg.precision", "run_dir"}
     threads = dataclasses.replace(other, torch_threads=7)
     assert decision_of(folder, threads).action is Action.RESUME
     with pytest.raises(ConfigError, match=r"not: torch_threads \(1 there, 7 here\)$"):
@@ -545,7 +545,8 @@ def test_dry_run_says_what_it_would_do_with_each_run_and_writes_nothing(hand_mad
     assert lines[1] == "  skip     FetchReach-v4-her-s0: finished: 400/400 env steps"
     assert lines[2] == "  resume   FetchReach-v4-her-s1: at 200/400 env steps"
     assert lines[3].split() == [sys.executable, "-m", "dcrl", "train", "--serial", "--resume",
-                                str(out / "FetchReach-v4-her-s1"), "--steps", "400", "--device", "auto"]  # fmt: skip
+                                str(out / "FetchReach-v4-her-s1"), "--steps", "400", "--device", "auto",
+                                "--precision", "fp32"]  # fmt: skip
     assert lines[4] == "  restart  FetchReach-v4-her-s2: a partial run without checkpoint: started again"
     assert lines[5].split()[-3:] == ["--config", str(out / "configs" / "FetchReach-v4-her-s2.json"), "--overwrite"]
     assert lines[6] == "  resume   FetchReach-v4-her-s3: at 100/400 env steps"  # a failed run is retried

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 import dcrl.api
 from dcrl.checkpoint import load_checkpoint, save_atomically
 from dcrl.cli import app, build_config
-from dcrl.config import RunConfig, Strategy
+from dcrl.config import Precision, RunConfig, Strategy, resolve_precision
 from dcrl.errors import ConfigError
 from dcrl.presets import preset_names, preset_settings
 from dcrl.runs import RunFolder, RunFolderExistsError, read_metrics, trained_serially
@@ -209,12 +209,16 @@ def test_dcrl_train_resume_continues_the_run_and_refuses_other_settings(tmp_path
     assert again.exit_code == 2 and "--resume" in again.output and "--overwrite" in again.output
     mixed = runner.invoke(app, ["train", "--serial", "--resume", str(run), "--seed", "4"])
     assert mixed.exit_code == 2 and "only --steps" in mixed.output
-    # No --serial: a resume continues the run the way it was trained (its folder holds the serial checkpoint).
-    resumed = runner.invoke(app, ["train", "--resume", str(run), "--steps", "600"])
+    assert json.loads((run / "config.json").read_text())["ddpg"]["precision"] == "fp32"
+    # No --serial: a resume continues the run the way it was trained (its folder holds the serial checkpoint); its
+    # precision may change (checkpoints are fp32), and config.json says which one trained from then on.
+    resumed = runner.invoke(app, ["train", "--resume", str(run), "--steps", "600", "--precision", "auto"])
     assert resumed.exit_code == 0, resumed.output
     assert "resuming at 300 env steps" in resumed.output
     assert [r["env_steps"] for r in read_metrics(run)] == [300, 600]
-    assert json.loads((run / "config.json").read_text())["schedule"]["total_env_steps"] == 600
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["schedule"]["total_env_steps"] == 600
+    assert saved["ddpg"]["precision"] == resolve_precision(Precision.AUTO, "cpu").value
     not_serial = runner.invoke(app, ["train", "--resume", str(tmp_path / "nothing")])
     assert not_serial.exit_code == 2 and "no config.json" in not_serial.output
 

@@ -175,7 +175,11 @@ def train_command(decision: Decision, folder: Path, config: RunConfig, serial: b
     train = [sys.executable, "-m", "dcrl", "train", *(["--serial"] if serial else [])]
     if decision.action is Action.RESUME:
         steps = str(config.schedule.total_env_steps)
-        return [*train, "--resume", str(folder), "--steps", steps, "--device", config.device]
+        return [
+            *train,
+            *("--resume", str(folder), "--steps", steps),
+            *("--device", config.device, "--precision", config.ddpg.precision.value),
+        ]
     if decision.action is Action.SKIP:
         return []
     return [*train, "--config", str(config_file), *(["--overwrite"] if decision.action is Action.RESTART else [])]

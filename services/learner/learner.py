@@ -7,6 +7,7 @@ of updates.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -215,9 +216,11 @@ class Learner:
         if state.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{where} is not a learner checkpoint of format {CHECKPOINT_FORMAT}")
         saved = RunConfig.from_dict(state["config"])
+        # Checkpoints are fp32 whatever the precision they were trained in, so a resume may change it.
+        saved_ddpg = dataclasses.replace(saved.ddpg, precision=self.config.ddpg.precision)
         for what, mine, theirs in (
             ("env_id", self.config.env_id, saved.env_id),
-            ("ddpg", self.config.ddpg, saved.ddpg),
+            ("ddpg", self.config.ddpg, saved_ddpg),
             ("replay", self.config.replay, saved.replay),
         ):
             if mine != theirs:
