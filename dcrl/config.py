@@ -165,7 +165,11 @@ class CurriculumConfig:
     """A rule is resolved at each refit from the number of goals and the dimensions they spread over. Scott's rule
     (0.25-0.32 for 1000 goals on a table) ranks the edge of the desired distribution first; 0.1 is so narrow that KDE
     noise ranks interior goals alongside it (benchmarks/ranking_bandwidth.py, docs/results.md)."""
-    refit_every_episodes: int = setting(20, "Episodes between refits of the density models.", integer_at_least(1))
+    refit_every_episodes: int = setting(
+        20, "Episodes between refits of DCRL's density models and goal selection.", integer_at_least(1)
+    )
+    """The paper selects exploration goals at the beginning of every epoch: 1,600 episodes under the paper preset,
+    whose value it is; the single-worker preset's 20 is a fifth of its 100-episode epoch (docs/strategies.md)."""
     test_success_window: int = setting(160, "Latest test episodes p_s of epsilon is measured on.", integer_at_least(1))
     """160 is the paper's test episodes per epoch: one epoch of the paper preset, 16 epochs of 10
     (TestSuccessWindow in services/curriculum/success.py says why)."""
@@ -202,6 +206,10 @@ class MegaConfig:
     kde_samples: int = setting(
         10_000, "Achieved goals the density is fitted on (MEGA, OMEGA).", integer_at_least(1), flag="--mega-kde-samples"
     )
+    refit_every_episodes: int = setting(
+        20, "Episodes between refits of the density (MEGA, OMEGA).", integer_at_least(1), flag="--mega-refit-every"
+    )
+    """mrl refits at every optimizer step; DCRL's refit interval (curriculum.refit_every_episodes) is its own."""
     bandwidth: float = setting(
         0.1, "Gaussian KDE bandwidth on z-scored goals (MEGA, OMEGA).", number_above(0), flag="--mega-bandwidth"
     )

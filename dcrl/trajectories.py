@@ -51,9 +51,11 @@ class GaussianMixtureParameters:
     trajectories differently from the authors' code. `weights` (the posterior mean mixing weights, summing to 1)
     travel along for logs only.
 
-    float64 rather than float32: the fitted precisions of nearly constant dimensions (a block that never moved)
-    reach 1e6, so float32 means and Cholesky factors would shift log-densities by far more than the 1e-6 relative
-    agreement with sklearn; 3 x 153 x 153 float64 numbers are about 0.56 MB, sent once per refit.
+    Held as float64, in which the learner evaluates the log densities. On the wire (`TrajectoryDensity`) the
+    curriculum sends the fit rounded to float32 (3 x 153 x 153 factors are about 0.28 MB, once per refit), so the
+    learner scores with the float32-rounded mixture, not with sklearn's to 1e-6: the fitted precisions of nearly
+    constant dimensions (a block that never moved) reach 1e6. Only the order of the log densities reaches the
+    replay (`rank_priorities` turns ranks into priorities).
     """
 
     weights: np.ndarray  # (K,)

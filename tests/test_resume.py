@@ -36,6 +36,10 @@ def test_the_paper_preset_is_the_paper_regime_of_16_workers():
     assert config.schedule.eval_every_env_steps == 1600 * 50 and config.schedule.eval_episodes == 160
     assert config.alpha == 0.5
     assert RunConfig.from_preset("paper", {"env_id": "FetchSlide-v4"}).alpha == 0.2
+    # Exploration goals set once per epoch of 1,600 episodes; 16 rings of 10^6 transitions, one per worker.
+    assert config.curriculum.refit_every_episodes == 1600 == config.schedule.eval_every_env_steps // 50
+    assert config.replay.capacity == 16 * 10**6
+    assert config.mega.refit_every_episodes == RunConfig().mega.refit_every_episodes  # MEGA's is its own
 
 
 def test_the_single_worker_preset_is_the_built_in_defaults():

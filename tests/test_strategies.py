@@ -22,7 +22,7 @@ from dcrl.agent.goals import (
 )
 from dcrl.agent.policy import Policy, weight_templates
 from dcrl.agent.rollout import ExplorationNoise, run_episode
-from dcrl.config import CherConfig, CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.config import CherConfig, CurriculumConfig, DDPGConfig, MegaConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
 from dcrl.envs import make_env, make_reward_function, place_task, task_spec
 from dcrl.errors import ConfigError
@@ -38,7 +38,7 @@ SMALL_NETS = DDPGConfig(hidden_size=32, hidden_layers=2, batch_size=64)
 
 def config_of(strategy: Strategy, **sections: object) -> RunConfig:
     return dataclasses.replace(
-        RunConfig(ddpg=SMALL_NETS, replay=ReplayConfig(capacity=50 * 40)),
+        RunConfig(ddpg=SMALL_NETS, replay=ReplayConfig(capacity=50 * 40), mega=MegaConfig(refit_every_episodes=2)),
         curriculum=CurriculumConfig(strategy=strategy, refit_every_episodes=2),
         **sections,  # type: ignore[arg-type]
     )

@@ -31,7 +31,7 @@ def strategy_config(strategy: Strategy) -> RunConfig:
         seed=4,
         ddpg=DDPGConfig(hidden_size=64, hidden_layers=2, batch_size=128),
         curriculum=CurriculumConfig(strategy=strategy, refit_every_episodes=2),
-        mega=MegaConfig(published_candidates=200),
+        mega=MegaConfig(published_candidates=200, refit_every_episodes=2),
         hgg=HggConfig(tasks_per_match=4, distance_resets=50),
         mep=MepConfig(refit_every_episodes=8, trajectories=50),
         schedule=ScheduleConfig(

@@ -65,7 +65,7 @@ class RarestGoalCurriculum:
         self.mix_desired_goal = self.strategy is Strategy.OMEGA
         self.task = config.task
         self.mega = config.mega
-        self.refit_every_episodes = config.curriculum.refit_every_episodes
+        self.refit_every_episodes = config.mega.refit_every_episodes
         self.rng = seeding.curriculum_rng(config.seed)
         self.achieved_goals = GoalBuffer(self.mega.achieved_buffer_size, self.task.goal_dim)
         self.desired_goals = GoalBuffer(config.curriculum.desired_buffer_size, self.task.goal_dim)

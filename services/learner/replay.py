@@ -109,9 +109,9 @@ class EpisodeReplayBuffer:
                 f"{self.task.env_id} needs {self.observation.shape[1:]}: it comes from another task"
             )
         for name in ("observation", "achieved_goal", "action", "goal"):
-            array = getattr(self, name)
-            array[:stored] = state[name].numpy()  # type: ignore[union-attr]
-            array[stored:] = 0.0
+            # Rows past `stored` are never read before the ring writes them; leaving them untouched keeps the
+            # pages of a large, lazily allocated ring unallocated (a 16M-transition ring is gigabytes).
+            getattr(self, name)[:stored] = state[name].numpy()  # type: ignore[union-attr]
         self._episodes_inserted = int(state["episodes_inserted"])
         if self.episodes_stored != stored:
             raise ValueError(
