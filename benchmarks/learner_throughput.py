@@ -321,10 +321,12 @@ def main() -> None:
             continue
         value = statistics.median(seconds[key])
         versus = ratio(key, (device, precision, threads, "bare torch loop"))
+        # Sampling computes no network, so it has no share of the matmul peak.
         share = 100 * rows / value * flops_per_sample / peak_flops(device, precision, threads)
+        shown = "-" if "sampling" in name else f"{share:.1f}"
         out(
             f"{device:<8}{precision:<6}{threads:>8}  {name:<22}{1 / value:>10.2f}{rows / value:>11.0f}"
-            f"{1e3 * value:>11.1f}{versus:>9.3f}{share:>8.1f}"
+            f"{1e3 * value:>11.1f}{versus:>9.3f}{shown:>8}"
         )
     out()
     out(f"FLOPs per sample of one update, counted from the layer shapes: {flops_per_sample:,}")

@@ -8,6 +8,10 @@ left out; what the rate implies for a run to the env steps where the paper prese
 they share its cores, and a process outside the benchmark takes them from one mode more than from another.
 
     python benchmarks/training_rate.py --steps 30000 --out benchmarks/results/training_rate
+    python benchmarks/training_rate.py --modes serial:1 serial:2 distributed:1:1 --precision fp32 bf16
+
+With several --precision values each mode runs in each of them back to back (so a slow drift of the machine's load
+reaches both alike), and a line `bf16 / fp32, MODE: X.XX` gives the ratio of their rates.
 
 Modes are `serial:THREADS` (the serial trainer, THREADS torch threads) and `distributed:ACTORS:THREADS` (the
 embedded `dcrl train`: curriculum, learner with THREADS threads and ACTORS actor processes over loopback Zenoh).
@@ -58,14 +62,14 @@ def parse_mode(text: str) -> Mode:
     raise argparse.ArgumentTypeError(f"mode {text!r}; allowed: serial:THREADS or distributed:ACTORS:THREADS")
 
 
-def run_mode(mode: Mode, args: argparse.Namespace) -> tuple[float, float, float]:
+def run_mode(mode: Mode, precision: str, args: argparse.Namespace) -> tuple[float, float, float]:
     """(env steps/s between the first and last epochs, wall seconds of the process, env steps measured)."""
-    folder = args.out / mode.folder_name
+    folder = args.out / f"{mode.folder_name}-{precision}"
     command = [
         sys.executable, "-m", "dcrl", "train",
         "--preset", "paper", "--env", args.env, "--strategy", args.strategy, "--seed", str(args.seed),
         "--steps", str(args.steps), "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
-        "--torch-threads", str(mode.threads), "--n-actors", str(mode.actors),
+        "--torch-threads", str(mode.threads), "--n-actors", str(mode.actors), "--precision", precision,
         "--run-dir", str(folder), "--overwrite", "--progress-interval", "0",
     ]  # fmt: skip
     if mode.serial:
@@ -89,14 +93,26 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--modes", nargs="+", type=parse_mode, default=[parse_mode(m) for m in DEFAULT_MODES])
+    parser.add_argument("--precision", nargs="+", default=["fp32"], help="ddpg.precision values, each per mode")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/training_rate"))
     args = parser.parse_args()
+    print(f"$ python {' '.join(sys.argv)}")
     print(f"{args.env}, {args.strategy}, paper preset, {args.steps:,d} env steps per mode; load {os.getloadavg()}")
-    print(f"{'mode':<38} {'env steps/s':>11} {'s/1k steps':>10} {'min to 740k':>11} {'process s':>9}")
+    print(f"{'mode':<38} {'prec':<5} {'env steps/s':>11} {'s/1k steps':>10} {'min to 740k':>11} {'process s':>9}")
+    ratios = []
     for mode in args.modes:
-        rate, seconds, _ = run_mode(mode, args)
-        minutes = STEPS_TO_090 / rate / 60
-        print(f"{mode.label:<38} {rate:>11.1f} {1000 / rate:>10.2f} {minutes:>11.1f} {seconds:>9.1f}", flush=True)
+        rates = {}
+        for precision in args.precision:
+            rate, seconds, _ = run_mode(mode, precision, args)
+            rates[precision] = rate
+            minutes = STEPS_TO_090 / rate / 60
+            print(
+                f"{mode.label:<38} {precision:<5} {rate:>11.1f} {1000 / rate:>10.2f} {minutes:>11.1f} {seconds:>9.1f}",
+                flush=True,
+            )
+        reference, *others = args.precision
+        ratios += [f"{other} / {reference}, {mode.label}: {rates[other] / rates[reference]:.2f}" for other in others]
+    print("\n".join(ratios))
     print(f"load at the end {os.getloadavg()}")
 
 

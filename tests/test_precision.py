@@ -128,3 +128,12 @@ def test_a_checkpoint_resumes_in_the_other_precision():
             assert torch.equal(tensor, state[name][key])
     fp32.update(random_batch(rng))  # and it trains on
     assert fp32.updates == 4
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="torch sees no GPU")
+@pytest.mark.parametrize("precision", [Precision.TF32, Precision.AUTO, Precision.FP32])
+def test_on_a_gpu_every_precision_it_supports_trains(precision):
+    ddpg = DDPG(PUSH, dataclasses.replace(NETS, precision=precision), seed=0, device="cuda")
+    metrics = ddpg.update(random_batch(np.random.default_rng(0)))
+    assert np.isfinite([metrics.critic_loss, metrics.actor_loss, metrics.mean_q]).all()
+    assert all(parameter.dtype == torch.float32 for parameter in ddpg.critic.parameters())
