@@ -307,3 +307,19 @@ def test_actual_goals_need_relabeling_and_a_share_in_zero_to_one():
         replay(actual_goal_fraction=1.5).validate()
     replay(her_k=0, actual_goal_fraction=0.0).validate()
     replay(actual_goal_fraction=1.0).validate()
+
+
+def test_a_config_that_is_a_directory_is_named_one_and_a_run_folders_config_offered(tmp_path: Path) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = CliRunner().invoke(app, ["train", "--serial", "--config", str(empty)])
+    assert result.exit_code == 2
+    assert "is a directory, not a file" in result.output and "does not exist" not in result.output
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(RunConfig().to_dict()))
+    result = CliRunner().invoke(app, ["train", "--serial", "--config", str(run)])
+    assert result.exit_code == 2
+    assert "is a directory" in result.output and "config.json?" in result.output
+    result = CliRunner().invoke(app, ["train", "--serial", "--config", str(tmp_path / "absent.toml")])
+    assert result.exit_code == 2 and "does not exist" in result.output

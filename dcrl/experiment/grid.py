@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from dcrl.config import RunConfig
-from dcrl.errors import ConfigError
+from dcrl.errors import ConfigError, not_a_readable_file
 from dcrl.presets import DEFAULT_PRESET, merge_settings
 
 GRID_KEYS = (
@@ -176,8 +176,9 @@ def run_folder_name(task: str, strategy: str, variant: str | None, seed: int) ->
 
 def load_grid(path: Path) -> Grid:
     """The grid in the TOML file `path`, validated whole; ConfigError naming the key and what is allowed."""
-    if not path.is_file():
-        raise ConfigError(f"grid file {path} does not exist")
+    problem = not_a_readable_file("grid file", path, "pass the TOML file of the grid (e.g. one in experiments/)")
+    if problem is not None:
+        raise ConfigError(problem)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
