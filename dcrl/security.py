@@ -136,7 +136,8 @@ def role_grants(keys: Keys, role: Role) -> Grants:
             subscribe=(keys.policy, keys.curriculum, keys.credits, keys.stop),
             query=(keys.latest_query,),
             tokens=(presence(Service.ACTOR),),
-            watch=(presence(Service.CURRICULUM),),  # a departed curriculum's goals are no longer pursued
+            # A departed curriculum's goals are no longer pursued; the live learner's incarnation is followed.
+            watch=(presence(Service.CURRICULUM), presence(Service.LEARNER)),
         )
     if role is Role.OPERATOR:
         return Grants(

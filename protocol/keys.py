@@ -9,6 +9,7 @@
 | dcrl/<run>/status/<service>/<instance>     | status          | every service        | launcher, monitors   |
 | dcrl/<run>/metrics/<service>/<instance>    | metrics         | learner (per epoch)  | launcher, loggers    |
 | dcrl/<run>/presence/<service>/<instance>   | liveliness token| every service        | liveliness listeners |
+| dcrl/<run>/presence/learner/incarnation-<n>| liveliness token| learner              | actors               |
 | dcrl/<run>/latest/policy                   | policy (reply)  | learner's queryable  | late joiners' get    |
 | dcrl/<run>/latest/curriculum               | curriculum (rep)| curriculum's queryab.| late joiners' get    |
 | dcrl/<run>/control/stop                    | stop            | launcher, any user   | every service        |
@@ -35,6 +36,7 @@ PREFIX = "dcrl"
 # (selector syntax), and no leading "@" (verbatim chunks that `**` never matches); 64 characters keep keys short.
 _CHUNK = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _ALLOWED = "1 to 64 characters of A-Z a-z 0-9 _ -"
+_INCARNATION_PREFIX = "incarnation-"
 
 
 class InvalidKeyNameError(ConfigError):
@@ -169,6 +171,26 @@ class Keys:
                 f"{key!r} is not a presence key of run {self.run!r}; allowed: {prefix}<service>/<instance>"
             )
         return parts[0], parts[1]
+
+    def learner_incarnation(self, incarnation: int) -> str:
+        """The liveliness token a learner declares for its incarnation `incarnation` for as long as it runs: the
+        actors follow the policies of the newest incarnation that is there (protocol/README.md, `policy`)."""
+        if isinstance(incarnation, bool) or not isinstance(incarnation, int) or incarnation < 0:
+            raise InvalidKeyNameError(f"learner incarnation {incarnation!r}; allowed: an integer >= 0")
+        return f"{self.root}/presence/learner/{_INCARNATION_PREFIX}{incarnation}"
+
+    @property
+    def learner_presence(self) -> str:
+        """Every learner instance's presence and incarnation tokens."""
+        return f"{self.root}/presence/learner/*"
+
+    def incarnation_of(self, key: str) -> int | None:
+        """The incarnation in a learner incarnation token's key; None for any other key (another presence token)."""
+        prefix = f"{self.root}/presence/learner/{_INCARNATION_PREFIX}"
+        digits = str(key)[len(prefix) :] if str(key).startswith(prefix) else ""
+        if not digits.isdigit() or not digits.isascii() or len(digits) > 18:
+            return None
+        return int(digits)
 
     @property
     def stop(self) -> str:

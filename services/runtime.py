@@ -189,6 +189,30 @@ class Departures:
         return departed
 
 
+class LiveIncarnations:
+    """The learner incarnations whose liveliness tokens are there now (`Keys.learner_incarnation`), kept from a
+    liveliness subscriber with history: a token declared before this process subscribed counts too."""
+
+    def __init__(self, keys: Keys) -> None:
+        self.keys = keys
+        self._lock = threading.Lock()
+        self._live: set[int] = set()
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        incarnation = self.keys.incarnation_of(str(sample.key_expr))
+        if incarnation is None:  # a learner's presence token by its instance name: no incarnation in it
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._live.discard(incarnation)
+            else:
+                self._live.add(incarnation)
+
+    def live(self) -> frozenset[int]:
+        with self._lock:
+            return frozenset(self._live)
+
+
 class Rejections:
     """Counts and logs malformed messages by key; a rejected message never reaches a buffer or crashes a loop."""
 
@@ -289,6 +313,19 @@ class ServiceRuntime:
         key = f"{self.keys.root}/presence/{check_chunk('service', service)}/*"
         self._entities.append(self.session.liveliness().declare_subscriber(key, departures.callback))
         return departures
+
+    def watch_learner_incarnations(self) -> LiveIncarnations:
+        """The learner incarnations that are there, now and from now on."""
+        assert self.session is not None
+        live = LiveIncarnations(self.keys)
+        liveliness = self.session.liveliness()
+        self._entities.append(liveliness.declare_subscriber(self.keys.learner_presence, live.callback, history=True))
+        return live
+
+    def declare_token(self, key: str) -> None:
+        """A liveliness token on `key` for as long as this runtime is open (or its process lives)."""
+        assert self.session is not None
+        self._entities.append(self.session.liveliness().declare_token(key))
 
     def serve_latest(self, key: str, latest: Callable[[], bytes | None]) -> None:
         """A queryable that answers a late joiner with the newest encoded value (none yet: no reply)."""

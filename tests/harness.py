@@ -219,6 +219,13 @@ class Services:
                 *self.network_flags(), "--log-level", "info", *extra]  # fmt: skip
 
     def start(self, actors: int = 2) -> None:
+        self.start_router()
+        self.spawn("curriculum", self.command("curriculum"))
+        self.spawn("learner", self.command("learner", "--run-dir", str(self.folder)))
+        self.spawn("actors", self.command("actor", "--n", str(actors), "--first-id", "0"))
+
+    def start_router(self) -> None:
+        """The run folder with its config.json, and with `router` the router, listening: services may start."""
         self.folder.mkdir(parents=True, exist_ok=True)
         (self.folder / "config.json").write_text(json.dumps(self.config.to_dict()))
         if self.router:
@@ -226,9 +233,6 @@ class Services:
             # The services and the monitor are clients: each fails at once if the router does not listen yet.
             wait_until("the router to listen", lambda: router.poll() is not None or accepts(self.port), 120)
             assert router.poll() is None, self.logs()
-        self.spawn("curriculum", self.command("curriculum"))
-        self.spawn("learner", self.command("learner", "--run-dir", str(self.folder)))
-        self.spawn("actors", self.command("actor", "--n", str(actors), "--first-id", "0"))
 
     def spawn(self, name: str, command: list[str]) -> subprocess.Popen:
         self.processes[name] = self.owner.start(command, log=self.folder / f"{name}.log")

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dcrl import data
-from dcrl.config import CurriculumConfig, RunConfig, Strategy
+from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig, Strategy
 from dcrl.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks
 from dcrl.envs import make_env
 from dcrl.envs.geometry import SceneGeometry, bounding_rectangle, box_extent, scene_geometry
@@ -510,8 +510,15 @@ def service(run_dir: Path | None, config: RunConfig) -> CurriculumService:
     return CurriculumService(config, FakeRuntime(), checkpoint=checkpoint, run_dir=run_dir)  # type: ignore[arg-type]
 
 
+def epochs_of_600_steps(config: RunConfig) -> RunConfig:
+    """`config` with epochs of 12 FetchReach episodes: a test result closes one once 6 have arrived since the last."""
+    return dataclasses.replace(config, schedule=ScheduleConfig(eval_every_env_steps=600))
+
+
 def test_the_curriculum_service_writes_a_view_on_each_test_result_and_resumes_its_open_epoch(tmp_path):
-    config = RunConfig(env_id="FetchReach-v4", seed=1, curriculum=CurriculumConfig(refit_every_episodes=2))
+    config = epochs_of_600_steps(
+        RunConfig(env_id="FetchReach-v4", seed=1, curriculum=CurriculumConfig(refit_every_episodes=2))
+    )
     rng = np.random.default_rng(0)
     first = service(tmp_path, config)
     for _ in range(12):
@@ -538,10 +545,11 @@ def test_the_curriculum_service_writes_a_view_on_each_test_result_and_resumes_it
     assert not list(tmp_path.glob("events.out.tfevents.*"))  # the run folder's own events are the learner's
 
     # A learner resumed from its checkpoint at 600 evaluates 1000 again: epoch 2 again, its old image purged.
-    resumed.take_episode(reach_episode(rng))
+    for _ in range(6):
+        resumed.take_episode(reach_episode(rng))
     resumed.take_test_result(data.TestResult(env_steps=1000, success_rate=0.5, episodes=2, policy_version=5))
     resumed.close_goal_writer()
-    assert [v.epoch for v in load_goal_views(tmp_path)] == [1, 2] and load_goal_views(tmp_path)[1].episodes == 1
+    assert [v.epoch for v in load_goal_views(tmp_path)] == [1, 2] and load_goal_views(tmp_path)[1].episodes == 6
     assert [event.step for event in events(tmp_path / "curriculum").Images(GOAL_VIEW_TAG)] == [600, 1000]
 
 
@@ -558,7 +566,9 @@ def test_a_curriculum_service_without_a_run_folder_records_and_writes_nothing(tm
 def test_a_real_curriculum_process_writes_a_view_when_a_test_result_arrives(processes: ProcessOwner, tmp_path):
     from dcrl.protocol import encode_episode, encode_test_result
 
-    config = RunConfig(env_id="FetchReach-v4", seed=4, curriculum=CurriculumConfig(refit_every_episodes=2))
+    config = epochs_of_600_steps(
+        RunConfig(env_id="FetchReach-v4", seed=4, curriculum=CurriculumConfig(refit_every_episodes=2))
+    )
     services = Services(config, tmp_path, processes)
     (tmp_path / "config.json").write_text(json.dumps(config.to_dict()))
     services.spawn("curriculum", services.command("curriculum", "--run-dir", str(tmp_path / "run")))

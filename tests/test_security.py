@@ -303,6 +303,10 @@ def test_queryables_queries_and_presence():
     curriculum_presence = f"{KEYS.root}/presence/curriculum/*"
     assert roles("ingress", "declare_liveliness_subscriber", curriculum_presence) == {"operator", "actor", "learner"}
     assert roles("egress", "liveliness_token", KEYS.presence("curriculum", "0")) >= {"actor", "learner"}
+    # Actors watch the learner's incarnation tokens: they follow the policies of the learner that is there.
+    assert roles("ingress", "liveliness_token", KEYS.learner_incarnation(1_800_000_000_000)) == {"learner"}
+    assert roles("ingress", "declare_liveliness_subscriber", KEYS.learner_presence) == {"operator", "actor"}
+    assert roles("egress", "liveliness_token", KEYS.learner_incarnation(1_800_000_000_000)) == {"operator", "actor"}
     assert roles("ingress", "query", "@/**") == set()
 
 

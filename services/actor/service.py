@@ -24,7 +24,7 @@ from dcrl.agent.goals import make_goal_selector
 from dcrl.agent.policy import Policy, weight_templates
 from dcrl.agent.rollout import ExplorationNoise, run_episode
 from dcrl.config import RunConfig
-from dcrl.data import CurriculumState
+from dcrl.data import CurriculumState, PolicySnapshot
 from dcrl.envs import make_env
 from dcrl.protocol import (
     EPISODE_QOS,
@@ -36,6 +36,7 @@ from dcrl.protocol import (
     encode_episode,
 )
 from dcrl.protocol.session import SessionConfig, SessionError
+from dcrl.services.actor.following import MAX_CLOCK_SKEW_MS, Verdict, policy_verdict
 from dcrl.services.runtime import (
     PARENT_PID_VARIABLE,
     ServiceRuntime,
@@ -120,8 +121,9 @@ class ActorCounters:
 
 
 class ActorService:
-    def __init__(self, config: RunConfig, runtime: ServiceRuntime, actor_id: int) -> None:
+    def __init__(self, config: RunConfig, runtime: ServiceRuntime, actor_id: int, restarted: bool = False) -> None:
         self.config = config
+        self.restarted = restarted  # its group's supervisor started it in place of a crashed one (status `restarted`)
         self.runtime = runtime
         self.keys: Keys = runtime.keys
         self.actor_id = actor_id
@@ -140,6 +142,7 @@ class ActorService:
         self.credits = CreditWindow(actor_id, CREDIT_WINDOW, LOST_AFTER_SECONDS)
         self.policy: Policy | None = None
         self.policy_order: tuple[int, int] = (-1, -1)  # (incarnation, version) of the policy in use
+        self.policies_kept_over = 0  # valid policies not followed: older, or not the live learner's (`following`)
         self.curriculum: CurriculumState | None = None
         self.counters = ActorCounters()
 
@@ -150,6 +153,7 @@ class ActorService:
         runtime.subscribe(keys.curriculum, self.curriculum_updates.callback)
         runtime.subscribe(keys.credits, self.credit_updates.callback)
         self.curriculum_departures = runtime.watch_departures("curriculum")
+        self.learners = runtime.watch_learner_incarnations()
 
     def ask_for_latest(self) -> None:
         """A late joiner's one query: the newest weights and curriculum, without waiting for the next broadcast."""
@@ -166,10 +170,8 @@ class ActorService:
             snapshot = rejections.decode(
                 lambda payload: decode_policy(payload, self.task, self.template, self.critic_template), message
             )
-            # (incarnation, version) orders snapshots: a restarted learner's weights supersede the old learner's.
-            if snapshot is not None and snapshot.order >= self.policy_order:
-                self.policy = Policy.from_snapshot(snapshot, self.task, self.config.ddpg)
-                self.policy_order = snapshot.order
+            if snapshot is not None:
+                self.consider(snapshot, message.key)
         if self.curriculum_departures.take() and self.curriculum is not None:
             # Its goals may be stale by the time it returns: pursue the task's own goals until it publishes again.
             log.warning("actor %d: the curriculum is gone; pursuing the task's goals until it returns", self.actor_id)
@@ -184,6 +186,25 @@ class ActorService:
             credits = rejections.decode(decode_credits, message)
             if credits is not None:
                 self.credits.update(credits, time.monotonic())
+
+    def consider(self, snapshot: PolicySnapshot, key: str) -> None:
+        """Follow `snapshot` if `following.policy_verdict` says so; refuse one from the future as a rejection."""
+        now_ms = time.time_ns() // 1_000_000
+        verdict = policy_verdict(snapshot.order, self.policy_order, self.learners.live(), now_ms)
+        if verdict is Verdict.FOLLOW:
+            self.policy = Policy.from_snapshot(snapshot, self.task, self.config.ddpg)
+            self.policy_order = snapshot.order
+        elif verdict is Verdict.FUTURE:
+            ahead = (snapshot.incarnation - now_ms) / 1000.0
+            self.runtime.rejections.reject(
+                key,
+                "IncarnationInTheFuture",
+                f"policy incarnation {snapshot.incarnation} is {ahead:.0f} s ahead of this machine's clock (at most "
+                f"{MAX_CLOCK_SKEW_MS / 1000:.0f} s allowed): a forged policy, or the learner's clock is wrong; "
+                "synchronize the machines' clocks (NTP)",
+            )
+        else:
+            self.policies_kept_over += 1
 
     def wait_for_policy(self) -> bool:
         next_query = 0.0
@@ -238,7 +259,9 @@ class ActorService:
             "in_flight": float(self.credits.in_flight),
             "episodes_written_off": float(self.credits.written_off),
             "learner_incarnation": float(self.policy_order[0]),
+            "policies_kept_over": float(self.policies_kept_over),
             "waited_seconds": self.counters.waited_seconds,
+            "restarted": float(self.restarted),
         }
 
     def run(self) -> None:
@@ -257,8 +280,10 @@ class ActorService:
         self.env.close()
 
 
-def actor_process(config_data: dict, session: SessionConfig, run: str, actor_id: int, log_level: str) -> None:
-    """Entry point of one spawned actor process."""
+def actor_process(
+    config_data: dict, session: SessionConfig, run: str, actor_id: int, log_level: str, restarted: bool = False
+) -> None:
+    """Entry point of one spawned actor process (`restarted`: in place of a crashed one)."""
     os.setsid()  # a process group of its own, so the supervisor's signals reach it and whatever it starts
     configure_logging(log_level)
     torch.set_num_threads(1)
@@ -266,7 +291,7 @@ def actor_process(config_data: dict, session: SessionConfig, run: str, actor_id:
     try:
         with ServiceRuntime("actor", str(actor_id), Keys(run), session) as runtime:
             install_signal_handlers(runtime.request_stop)
-            service = ActorService(config, runtime, actor_id)
+            service = ActorService(config, runtime, actor_id, restarted)
             try:
                 service.run()
             finally:
@@ -296,7 +321,7 @@ def run_actor_group(
             chosen = actor_id if restarts == 0 else random_actor_id()
             process = context.Process(
                 target=actor_process,
-                args=(config.to_dict(), session, run, chosen, log_level),
+                args=(config.to_dict(), session, run, chosen, log_level, restarts > 0),
                 name=f"dcrl-actor-{chosen}",
             )
             process.start()

@@ -71,6 +71,8 @@ class LearnerService:
 
     def declare(self) -> None:
         runtime, keys = self.runtime, self.keys
+        # Before the first broadcast: the actors follow this incarnation's policies while its token is there.
+        runtime.declare_token(keys.learner_incarnation(self.incarnation))
         self.policy_publisher = runtime.declare_publisher(keys.policy, POLICY_QOS)
         self.credits_publisher = runtime.declare_publisher(keys.credits, CURRICULUM_QOS)
         self.test_publisher = runtime.declare_publisher(keys.test_results, TEST_RESULT_QOS)
