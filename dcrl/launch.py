@@ -55,6 +55,12 @@ def run_name_for(path: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", path.name)[-64:] or "run"
 
 
+def per_second(count: float, previous: float, elapsed: float) -> float | None:
+    """The rate of a count since the previous row; None when it fell (a learner restarted from its checkpoint counts
+    from there again), so a restart shows as unknown rather than as a negative rate."""
+    return None if count < previous else (count - previous) / elapsed
+
+
 @dataclass
 class Progress:
     """The newest status of every service instance, folded into one `StatusSnapshot` per progress row."""
@@ -65,7 +71,7 @@ class Progress:
     last_steps: float = 0.0
     last_episodes: float = 0.0
     last_updates: float = 0.0
-    restarts: int = 0
+    restarts: int = 0  # the launcher's supervisor's
     env_step_rate: RateWindow = field(default_factory=RateWindow)  # of the learner's env steps, for the ETA
 
     def add(self, status: Status) -> None:
@@ -79,18 +85,34 @@ class Progress:
     def counter(self, service: str, name: str) -> float:
         return sum(status.counters.get(name, 0.0) for status in self.of(service))
 
+    def learner(self) -> Status | None:
+        """The newest learner's status. A crashed learner's last one stays recent for a while after its successor
+        reports, and the two count from different points (the successor from the checkpoint): never summed."""
+        recent = self.of("learner")
+        return max(recent, key=lambda status: status.wall_time) if recent else None
+
+    def replaced_actors(self) -> int:
+        """Rollout processes that their actor group's supervisor restarted after a crash: each reports under an id of
+        its own, with `restarted` set, so every such instance ever seen is one restart."""
+        return sum(1 for (name, _), s in self.statuses.items() if name == "actor" and s.counters.get("restarted"))
+
     def snapshot(self) -> StatusSnapshot | None:
         """The run now, with the rates since the previous snapshot; None while no learner reports."""
         now = time.monotonic()
-        if not self.of("learner"):
+        learner = self.learner()
+        if learner is None:
             return None
+        counters = learner.counters
         elapsed = max(now - self.last_line, 1e-9) if self.last_line else max(now - self.started, 1e-9)
-        steps = self.counter("learner", "env_steps")
-        episodes = self.counter("learner", "episodes")
-        updates = self.counter("learner", "updates")
-        rates = (episodes - self.last_episodes) / elapsed, (updates - self.last_updates) / elapsed
+        steps = counters.get("env_steps", 0.0)
+        episodes = counters.get("episodes", 0.0)
+        updates = counters.get("updates", 0.0)
+        rates = (
+            per_second(episodes, self.last_episodes, elapsed),
+            per_second(updates, self.last_updates, elapsed),
+        )
         self.last_line, self.last_steps, self.last_episodes, self.last_updates = now, steps, episodes, updates
-        total = int(self.counter("learner", "total_env_steps"))
+        total = int(counters.get("total_env_steps", 0.0))
         self.env_step_rate.add(now, steps)
         # A learner status without its budget (an older learner) has no time left to tell.
         eta = eta_seconds(int(steps), total, self.env_step_rate.rate()) if total > 0 else None
@@ -98,24 +120,25 @@ class Progress:
         rejected = int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
         # The learner counts every gap in an actor's sequence numbers, the written-off episodes too once the actor
         # publishes again: its count alone is the number lost.
-        lost = int(self.counter("learner", "episodes_lost"))
-        # A learner status without critic_loss shows "-" rather than a made-up 0.
-        critic = [s.counters["critic_loss"] for s in self.of("learner") if "critic_loss" in s.counters]
+        lost = int(counters.get("episodes_lost", 0.0))
+        # No curriculum reporting its epsilon (one restarting loads its checkpoint first) shows "-", not a made-up 0.
+        epsilon = [s for s in self.of("curriculum") if "epsilon" in s.counters]
         return StatusSnapshot(
             env_steps=int(steps),
             total_env_steps=total,
             episodes_per_second=rates[0],
             updates_per_second=rates[1],
-            test_success=self.counter("learner", "test_success"),
-            epsilon=self.counter("curriculum", "epsilon"),
-            policy_lag=self.counter("learner", "policy_lag"),
-            critic_loss=sum(critic) if critic else None,
+            test_success=counters.get("test_success", 0.0),
+            epsilon=max(epsilon, key=lambda status: status.wall_time).counters["epsilon"] if epsilon else None,
+            policy_lag=counters.get("policy_lag", 0.0),
+            # A learner status without critic_loss shows "-" rather than a made-up 0.
+            critic_loss=counters.get("critic_loss"),
             wall_seconds=now - self.started,
             actors=len(self.of("actor")),
             rejected=rejected,
             lost=lost,
-            restarts=self.restarts,
-            stalled_seconds=max(self.counter("learner", "stalled_seconds"), 0.0),
+            restarts=self.restarts + self.replaced_actors(),
+            stalled_seconds=max(counters.get("stalled_seconds", 0.0), 0.0),
             eta_seconds=eta,
         )
 

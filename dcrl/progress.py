@@ -227,17 +227,17 @@ class StatusSnapshot:
 
     env_steps: int
     total_env_steps: int
-    episodes_per_second: float  # since the previous snapshot
-    updates_per_second: float
+    episodes_per_second: float | None  # since the previous snapshot; None when the count fell (a restarted learner)
+    updates_per_second: float | None
     test_success: float
-    epsilon: float
+    epsilon: float | None  # None while no curriculum reports it (one restarting loads its checkpoint)
     policy_lag: float
     critic_loss: float | None  # None while no learner status carries it
     wall_seconds: float  # since the launcher started
     actors: int  # actor instances that reported lately
     rejected: int  # messages every instance refused to decode, summed
     lost: int  # episodes the learner counted as lost
-    restarts: int  # restarts of crashed services by the supervisor
+    restarts: int  # restarts of crashed services by the launcher's supervisor and of rollout processes by theirs
     stalled_seconds: float  # 0 unless the learner has inserted nothing for longer than it tolerates
     eta_seconds: float | None = None  # to the env-step budget at the recent rate; None unknown
 
@@ -246,10 +246,10 @@ def status_cells(snapshot: StatusSnapshot) -> tuple[str, ...]:
     """The cells of one distributed status row, in the order of `DISTRIBUTED_COLUMNS`."""
     return (
         f"{snapshot.env_steps:,d}/{snapshot.total_env_steps:,d}",
-        f"{snapshot.episodes_per_second:.1f}",
-        f"{snapshot.updates_per_second:.1f}",
+        _or_dash(snapshot.episodes_per_second, 1),
+        _or_dash(snapshot.updates_per_second, 1),
         f"{snapshot.test_success:.2f}",
-        f"{snapshot.epsilon:.3f}",
+        _or_dash(snapshot.epsilon, 3),
         f"{snapshot.policy_lag:.1f}",
         _or_dash(snapshot.critic_loss, 4),
         f"{snapshot.wall_seconds:.1f}",

@@ -310,6 +310,42 @@ def test_the_fold_waits_for_the_learner_then_sums_the_counters():
     assert again.episodes_per_second == 0.0  # nothing new since the previous row
 
 
+def test_after_a_learner_restart_the_fold_reads_the_new_learner_alone_and_shows_its_rates_as_unknown():
+    progress = Progress()
+    progress.add(status("curriculum", "0", epsilon=0.25))
+    old = Status("learner", "learner-11", time.time() - 2.0, {"env_steps": 5000.0, "episodes": 100.0, "updates": 900.0})
+    progress.add(old)
+    progress.last_line = time.monotonic() - 2.0
+    assert progress.snapshot() is not None
+    # Killed; its successor resumed from the checkpoint at 4,000 env steps, and the old status is still recent.
+    progress.add(status("learner", "learner-12", env_steps=4000.0, episodes=80.0, updates=700.0))
+    restarted = progress.snapshot()
+    assert restarted is not None and restarted.env_steps == 4000  # not 9,000: the two are never summed
+    assert restarted.episodes_per_second is None and restarted.updates_per_second is None
+    assert status_cells(restarted)[1:3] == ("-", "-")  # not -6.3 episodes/s
+    progress.add(status("learner", "learner-12", env_steps=4100.0, episodes=82.0, updates=710.0))
+    after = progress.snapshot()
+    assert after is not None and after.episodes_per_second is not None and after.episodes_per_second > 0
+
+
+def test_a_restarted_rollout_process_counts_as_a_restart_and_a_missing_epsilon_as_unknown():
+    progress = Progress()
+    progress.add(status("learner", "learner-1", env_steps=100.0))
+    progress.add(status("actor", "0", restarted=0.0))
+    progress.restarts = 2  # the launcher's supervisor's
+    assert progress.snapshot().restarts == 2  # type: ignore[union-attr]
+    # Actor 1 crashed; its group's supervisor started a replacement under a fresh id.
+    progress.add(Status("actor", "1", time.time() - 60.0, {"restarted": 0.0}))
+    progress.add(status("actor", "1873311", restarted=1.0))
+    progress.add(status("actor", "942113", restarted=1.0))  # and another
+    now = progress.snapshot()
+    assert now is not None and now.restarts == 4 and now.actors == 3
+    # No curriculum status yet (a restarted one loads its checkpoint): epsilon is unknown, not 0.000.
+    assert now.epsilon is None and status_cells(now)[4] == "-"
+    progress.add(status("curriculum", "0", epsilon=0.125))
+    assert progress.snapshot().epsilon == 0.125  # type: ignore[union-attr]
+
+
 def test_the_fold_shows_a_note_then_rows_with_the_stall_after_them(plain_environment):
     out = io.StringIO()
     table = ProgressTable(DISTRIBUTED_COLUMNS, file=out)

@@ -288,6 +288,13 @@ def test_training_goes_on_when_an_actor_crashes(processes, tmp_path):
         steps = monitor.counter("learner", "env_steps")
         monitor.wait_for("training to go on", lambda: monitor.counter("learner", "env_steps") > steps + 500, 60)
         assert services.processes["learner"].poll() is None and services.processes["curriculum"].poll() is None
+        # Its replacement says so in its status: the launcher's progress table counts it in `restarts`.
+        monitor.wait_for(
+            "the replacement's status",
+            lambda: any(s.counters.get("restarted") for (name, _), s in monitor.statuses.items() if name == "actor"),
+            60,
+            services,
+        )
     finally:
         monitor.close()
         services.stop()
