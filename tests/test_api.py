@@ -176,6 +176,7 @@ def test_progress_rows_do_not_change_what_a_run_computes(tmp_path, capsys):
     assert rows[0] == rows[1] and len(rows[0]) == 2
 
 
+@pytest.mark.process
 def test_a_distributed_run_through_the_api_writes_an_info_log_per_service(tmp_path):
     with ProcessOwner(adopt_children=True):  # the services are children of this process: none is left behind
         schedule = {"total_env_steps": 1000, "eval_every_env_steps": 500, "eval_episodes": 2, "samples_per_insert": 8.0}
@@ -204,6 +205,7 @@ def test_record_logs_takes_info_into_its_file_for_the_block_only(tmp_path):
     assert LOG_FORMAT.startswith("%(asctime)s %(levelname)s %(name)s")
 
 
+@pytest.mark.process
 def test_record_logs_keeps_warnings_on_stderr_where_nothing_else_handles_them(tmp_path):
     script = (
         "import logging, pathlib, sys\n"
@@ -219,6 +221,7 @@ def test_record_logs_keeps_warnings_on_stderr_where_nothing_else_handles_them(tm
     assert "INFO dcrl.x" in (tmp_path / "x.log").read_text() and "to both" in (tmp_path / "x.log").read_text()
 
 
+@pytest.mark.process
 def test_import_dcrl_stays_light_and_exports_a_documented_api():
     script = (
         "import inspect, sys\n"

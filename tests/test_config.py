@@ -176,6 +176,7 @@ def test_importing_dcrl_makes_openmp_threads_sleep_unless_the_user_chose(process
         assert result.stdout.strip() == expected, result.stderr
 
 
+@pytest.mark.process
 def test_a_service_that_cannot_reach_its_router_says_so_in_one_line(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"  # nothing listens there
     for service in (["actor", "--n", "2"], ["curriculum"], ["learner", "--run-dir", str(tmp_path / "run")]):

@@ -978,6 +978,7 @@ def test_slurm_submits_every_unfinished_run_as_one_array_and_records_the_job_ids
     assert "skip    FetchReach-v4-her-s4: already submitted as job 100_3" in again.output
 
 
+@pytest.mark.process
 def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued(hand_made, monkeypatch):
     """submitit calls `checkpoint` on its signal before a time limit: the run gets SIGTERM (a stand-in for `dcrl
     train` here, which exits 130 on it), is recorded interrupted, and the requeued job is the same ticket's."""
@@ -1022,6 +1023,7 @@ def test_any_exit_while_the_queue_stops_its_runs_is_an_interruption_not_a_failur
     assert outcome_of(1, finished=True, stopping=True) is Outcome.FINISHED
 
 
+@pytest.mark.process
 def test_a_run_ignores_slurms_time_limit_warning_so_submitit_can_stop_it_with_its_checkpoint():
     import subprocess
 
@@ -1058,6 +1060,7 @@ def one_run_grid(folder: Path, budget: int, every: int = 100, serial: bool = Tru
     return write_grid(folder, text.replace("SERIAL", "" if serial else "serial = false"))
 
 
+@pytest.mark.process
 def test_sigterm_to_the_queue_stops_its_run_once_with_a_checkpoint_and_the_same_command_resumes_it(tmp_path):
     """A job scheduler's (or `kill`'s) SIGTERM, not a Ctrl-C: the queue stops its run once, waits for it, exits 130
     with the command that continues, records the run interrupted and lets go of its lock; the same command, on the

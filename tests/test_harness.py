@@ -40,6 +40,7 @@ def start_family(start: Callable[[list[str]], object], folder: Path, own_session
     return [int(f.read_text()) for f in files]
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("own_session", [False, True], ids=["grandchild-in-the-group", "grandchild-in-its-own-session"])
 def test_a_failing_test_leaves_neither_child_nor_grandchild(tmp_path, own_session):
     pids: list[int] = []
@@ -50,6 +51,7 @@ def test_a_failing_test_leaves_neither_child_nor_grandchild(tmp_path, own_sessio
     assert len(pids) == 2 and not [pid for pid in pids if alive(pid)]
 
 
+@pytest.mark.process
 def test_a_grandchild_left_in_the_group_of_a_child_already_reaped_is_killed(tmp_path):
     # As an actor group stopped and waited for by the test, whose actors linger.
     with ProcessOwner(grace=2.0) as owner:
@@ -60,6 +62,7 @@ def test_a_grandchild_left_in_the_group_of_a_child_already_reaped_is_killed(tmp_
     assert not alive(grandchild)
 
 
+@pytest.mark.process
 def test_a_command_past_its_timeout_fails_the_test_and_is_killed(tmp_path):
     with ProcessOwner(grace=2.0) as owner:
         pids = start_family(owner.start, tmp_path, own_session=False)
@@ -72,6 +75,7 @@ def test_a_command_past_its_timeout_fails_the_test_and_is_killed(tmp_path):
     assert not [pid for pid in pids if alive(pid)]
 
 
+@pytest.mark.process
 def test_children_this_process_starts_itself_are_adopted(tmp_path):
     # As run_local, called in the test's own process, starts the services.
     started: list[subprocess.Popen] = []

@@ -349,6 +349,7 @@ def test_the_cli_writes_a_video_of_the_episodes_frames(
     assert sorted(path.name for path in out.parent.iterdir()) == ["out.mp4"]  # no .partial left
 
 
+@pytest.mark.process
 def test_recording_does_not_change_the_episodes(run: Path, tmp_path: Path, rendering: str) -> None:
     plain = CliRunner().invoke(app, ["play", str(run), "--episodes", "3"])
     recorded = CliRunner().invoke(
@@ -385,6 +386,7 @@ def played(
     return successes, episodes, videos
 
 
+@pytest.mark.process
 def test_the_video_shows_the_scene_moving(run: Path, tmp_path: Path, rendering: str) -> None:
     config, policy = load_policy(run)
     path = tmp_path / "one.mp4"
@@ -414,6 +416,7 @@ class Breaks:
         return np.zeros(4, dtype=np.float32)
 
 
+@pytest.mark.process
 def test_a_play_cut_short_leaves_no_video(run: Path, tmp_path: Path, rendering: str) -> None:
     config = load_run_config(run)
     with pytest.raises(RuntimeError, match="cut short"):

@@ -1006,6 +1006,7 @@ def test_bad_session_settings() -> None:
 # ------------------------------------------------------------------------------------------------ real zenoh
 
 
+@pytest.mark.process
 def test_episode_over_zenoh_between_two_peer_sessions() -> None:
     keys, config = Keys("protocol-test"), SessionConfig(loopback_port=free_loopback_port())
     received: queue.Queue[bytes] = queue.Queue(maxsize=16)
@@ -1098,6 +1099,7 @@ def test_default_config_meshes_processes_on_loopback_and_survives_the_rendezvous
     assert heard == {"n0": ["n1", "n2"], "n1": ["n0", "n2", "n3"], "n2": ["n0", "n1", "n3"], "n3": ["n1", "n2"]}
 
 
+@pytest.mark.process
 def test_open_session_failure_is_a_session_error() -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))

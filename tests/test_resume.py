@@ -402,6 +402,7 @@ def test_one_learner_and_one_curriculum_per_folder_however_they_were_started(tmp
         pass
 
 
+@pytest.mark.process
 def test_the_services_of_a_distributed_run_hold_its_folder_while_they_live(tmp_path):
     """The launcher passes the folder's lock to the services it starts: a learner still writing its checkpoint after
     its launcher died (SIGKILL) keeps the folder held, and the kernel frees it with the last of them."""

@@ -420,6 +420,7 @@ FORGERIES = [
 ]
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(("sender", "key", "receiver", "legit"), FORGERIES)
 def test_a_role_cannot_publish_what_is_not_its_own(network, sender, key, receiver, legit):
     assert not delivered(network, sender, key, receiver, legit)
@@ -436,11 +437,13 @@ ALLOWED = [
 ]
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(("sender", "key", "receiver"), ALLOWED)
 def test_each_role_publishes_its_own_keys(network, sender, key, receiver):
     assert delivered(network, sender, key, receiver, legit=sender)
 
 
+@pytest.mark.process
 def test_the_actor_certificate_with_the_learner_password_is_nobody(network):
     mixed = network.config("actor")
     mixed["transport"]["auth"] = network.config("learner")["transport"]["auth"]
@@ -451,6 +454,7 @@ def test_the_actor_certificate_with_the_learner_password_is_nobody(network):
     assert not delivered(network, "learner", KEYS.policy, "actor", "learner", sender_config=swapped)
 
 
+@pytest.mark.process
 def test_a_monitor_reads_status(network):
     monitor = network.client("monitor")
     statuses: list[Status] = []
@@ -481,6 +485,7 @@ def without_certificate(config: dict[str, Any]) -> dict[str, Any]:
     return config
 
 
+@pytest.mark.process
 def test_anonymous_clients_are_refused(network):
     plain = network.config("monitor")
     plain["connect"]["endpoints"] = [f"tcp/127.0.0.1:{network.port}"]
@@ -492,10 +497,12 @@ def test_anonymous_clients_are_refused(network):
     refused(network, no_certificate)
 
 
+@pytest.mark.process
 def test_the_password_without_the_certificate_is_refused(network):
     refused(network, without_certificate(network.config("learner")))
 
 
+@pytest.mark.process
 def test_a_certificate_without_its_password_is_refused(network):
     for auth in ({}, {"usrpwd": {"user": "monitor", "password": "guessed"}}):
         config = network.config("monitor")
@@ -503,6 +510,7 @@ def test_a_certificate_without_its_password_is_refused(network):
         refused(network, config)
 
 
+@pytest.mark.process
 def test_a_certificate_of_another_ca_is_refused(network, tmp_path):
     impostor = issue(make_ca(RUN), common_name(RUN, "learner"))  # the right name, the wrong signer
     (tmp_path / "impostor.pem").write_bytes(impostor.certificate_pem())
@@ -514,6 +522,7 @@ def test_a_certificate_of_another_ca_is_refused(network, tmp_path):
     assert network.client("learner") is not None  # the genuine learner still gets in
 
 
+@pytest.mark.process
 def test_a_client_does_not_trust_a_router_of_another_ca(network, tmp_path):
     (tmp_path / "other-ca.pem").write_bytes(make_ca(RUN).certificate_pem())
     config = network.config("monitor")
@@ -524,6 +533,7 @@ def test_a_client_does_not_trust_a_router_of_another_ca(network, tmp_path):
     refused(network, renamed)
 
 
+@pytest.mark.process
 def test_a_client_cannot_read_the_router_admin_space(network):
     port = free_loopback_port()
     router_config = config_of(network.secrets / "router.json5")

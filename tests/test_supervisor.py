@@ -45,6 +45,7 @@ def alive(pid: int) -> bool:
     return True
 
 
+@pytest.mark.process
 def test_a_crashing_child_is_restarted_with_doubling_delays_then_given_up(supervisor: Supervisor) -> None:
     commands: list[int] = []
 
@@ -62,6 +63,7 @@ def test_a_crashing_child_is_restarted_with_doubling_delays_then_given_up(superv
     assert events[-1].what == "gave up" and supervisor.failed == ["crasher"]
 
 
+@pytest.mark.process
 def test_a_finished_child_is_not_restarted(supervisor: Supervisor) -> None:
     supervisor.add("done", command_starter(lambda restarts: [PYTHON, "-c", "pass"], os.environ))
     supervisor.start_all()
@@ -69,6 +71,7 @@ def test_a_finished_child_is_not_restarted(supervisor: Supervisor) -> None:
     assert [event.what for event in events] == ["finished"] and supervisor.restarts == 0
 
 
+@pytest.mark.process
 def test_a_killed_child_comes_back_and_its_log_keeps_both_lives(supervisor: Supervisor, tmp_path: Path) -> None:
     log = tmp_path / "child.log"
     script = "import sys, time; print('up', flush=True); time.sleep(60)"
@@ -86,6 +89,7 @@ def test_a_killed_child_comes_back_and_its_log_keeps_both_lives(supervisor: Supe
     assert "--- started" in text and "--- restarted (1)" in text
 
 
+@pytest.mark.process
 def test_stop_ends_every_child_and_the_children_they_started(tmp_path: Path) -> None:
     grandchild_pid = tmp_path / "grandchild.pid"
     script = (
@@ -112,6 +116,7 @@ def test_stop_ends_every_child_and_the_children_they_started(tmp_path: Path) -> 
         time.sleep(0.01)
 
 
+@pytest.mark.process
 def test_restarts_disabled_reports_the_first_crash(supervisor: Supervisor) -> None:
     supervisor.policy = RestartPolicy(enabled=False)
     supervisor.add("crasher", command_starter(lambda restarts: [PYTHON, "-c", "raise SystemExit(1)"], os.environ))
