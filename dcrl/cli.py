@@ -369,8 +369,6 @@ def service_setup(
     resume_dir: Path | None = None,
 ):
     """The config, keys and session of a service; with `resume_dir`, the config is that run's own (or --config's)."""
-    from dcrl.protocol import Keys
-    from dcrl.protocol.session import SessionError, build_zenoh_config, open_session
     from dcrl.services.runtime import configure_logging
 
     if resume_dir is not None:
@@ -391,6 +389,26 @@ def service_setup(
             raise fail(f"--resume continues the run with its own config.json: leave out {', '.join(changed)}")
     try:
         config = build_config(config_file, as_overrides(given))
+    except ConfigError as error:
+        raise fail(str(error)) from None
+    keys, session = network_setup(run, mode, connect, listen, zenoh_config, port)
+    configure_logging(log_level)
+    return config, keys, session
+
+
+def network_setup(
+    run: str,
+    mode: str | None,
+    connect: list[str] | None,
+    listen: list[str] | None,
+    zenoh_config: Path | None,
+    port: int,
+):
+    """The keys of `run` and the session of the network flags; a client's router is checked before anything starts."""
+    from dcrl.protocol import Keys
+    from dcrl.protocol.session import SessionError, build_zenoh_config, open_session
+
+    try:
         keys = Keys(run)
         session = session_config(mode, connect, listen, zenoh_config, port)
         client = json.loads(build_zenoh_config(session).get_json("mode")) == "client"
@@ -402,8 +420,7 @@ def service_setup(
             open_session(session).close()
         except SessionError as error:
             raise fail(f"{error}; start `dcrl router` (or zenohd) there first, or check --connect") from None
-    configure_logging(log_level)
-    return config, keys, session
+    return keys, session
 
 
 def given_run_dir(given: GivenSettings) -> Path | None:
@@ -556,6 +573,42 @@ def router(
         typer.echo(f"router listening on {', '.join(map(str, endpoints))}")
         while not stop.is_set():
             stop.wait(0.5)
+
+
+@app.command("status")
+def status_command(
+    run: RunName = "default",
+    mode: ModeOption = None,
+    connect: ConnectOption = None,
+    listen: ListenOption = None,
+    zenoh_config: ZenohConfigOption = None,
+    port: PortOption = 7447,
+    once: Annotated[
+        bool, typer.Option("--once", help="Show the run once, after --wait seconds, and exit. Default: redraw.")
+    ] = False,
+    as_json: Annotated[
+        bool,
+        typer.Option("--json", help="One JSON object per view (services, their fields, healthy) instead of a table."),
+    ] = False,
+    wait: Annotated[
+        float,
+        typer.Option("--wait", min=0.0, help="Seconds to listen before the first view (services report about 1 Hz)."),
+    ] = 5.0,
+    interval: Annotated[float, typer.Option("--interval", min=0.1, help="Seconds between redraws.")] = 2.0,
+    log_level: LogLevel = "warning",
+) -> None:
+    """Every service of a run, read only: presence, env steps, rates, policy version and lag, rejected, lost,
+    restarts, STALLED. A secured router's run needs --zenoh-config monitor.json5.
+
+    Exit code 0 when the learner, the curriculum and an actor are there and the learner is not stalled, 1 when a
+    service is missing or the run stalls (--once; else the last view's, on Ctrl-C), 2 for a bad option or network.
+    """
+    from dcrl.monitor import watch_run
+    from dcrl.services.runtime import configure_logging
+
+    keys, session = network_setup(run, mode, connect, listen, zenoh_config, port)
+    configure_logging(log_level)
+    raise typer.Exit(code=watch_run(session, keys, sys.stdout, once, as_json, wait, interval))
 
 
 @app.command("play")

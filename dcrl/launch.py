@@ -37,6 +37,7 @@ from dcrl.progress import (
 )
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
+from dcrl.run_view import lost_episodes, newest, per_second, present, rejected, restarts, stalled_seconds
 from dcrl.runs import LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir, holding_run_folder
 from dcrl.services.runtime import PARENT_PID_VARIABLE, Inbox, ServiceRuntime
 from dcrl.supervisor import RestartPolicy, Supervisor, command_starter
@@ -53,12 +54,6 @@ def free_loopback_port() -> int:
 def run_name_for(path: Path) -> str:
     """A key chunk from the run folder's name: the run's namespace on the network."""
     return re.sub(r"[^A-Za-z0-9_-]", "-", path.name)[-64:] or "run"
-
-
-def per_second(count: float, previous: float, elapsed: float) -> float | None:
-    """The rate of a count since the previous row; None when it fell (a learner restarted from its checkpoint counts
-    from there again), so a restart shows as unknown rather than as a negative rate."""
-    return None if count < previous else (count - previous) / elapsed
 
 
 @dataclass
@@ -78,23 +73,15 @@ class Progress:
         self.statuses[(status.service, status.instance)] = status
 
     def of(self, service: str) -> list[Status]:
-        """The instances of a service that reported within the last 5 s (a crashed actor drops out)."""
-        recent = time.time() - 5.0
-        return [s for (name, _), s in self.statuses.items() if name == service and s.wall_time >= recent]
+        """The instances of a service that are there now (`dcrl.run_view.present`: a crashed actor drops out)."""
+        return present(self.statuses.values(), service, time.time())
 
     def counter(self, service: str, name: str) -> float:
         return sum(status.counters.get(name, 0.0) for status in self.of(service))
 
     def learner(self) -> Status | None:
-        """The newest learner's status. A crashed learner's last one stays recent for a while after its successor
-        reports, and the two count from different points (the successor from the checkpoint): never summed."""
-        recent = self.of("learner")
-        return max(recent, key=lambda status: status.wall_time) if recent else None
-
-    def replaced_actors(self) -> int:
-        """Rollout processes that their actor group's supervisor restarted after a crash: each reports under an id of
-        its own, with `restarted` set, so every such instance ever seen is one restart."""
-        return sum(1 for (name, _), s in self.statuses.items() if name == "actor" and s.counters.get("restarted"))
+        """The newest learner's status (`dcrl.run_view.newest`: a crashed learner and its successor never summed)."""
+        return newest(self.of("learner"))
 
     def snapshot(self) -> StatusSnapshot | None:
         """The run now, with the rates since the previous snapshot; None while no learner reports."""
@@ -116,11 +103,6 @@ class Progress:
         self.env_step_rate.add(now, steps)
         # A learner status without its budget (an older learner) has no time left to tell.
         eta = eta_seconds(int(steps), total, self.env_step_rate.rate()) if total > 0 else None
-        # Every instance's own count, the launcher's among them (it publishes a status like every service).
-        rejected = int(sum(s.counters.get("rejected", 0.0) for s in self.statuses.values()))
-        # The learner counts every gap in an actor's sequence numbers, the written-off episodes too once the actor
-        # publishes again: its count alone is the number lost.
-        lost = int(counters.get("episodes_lost", 0.0))
         # No curriculum reporting its epsilon (one restarting loads its checkpoint first) shows "-", not a made-up 0.
         epsilon = [s for s in self.of("curriculum") if "epsilon" in s.counters]
         return StatusSnapshot(
@@ -135,10 +117,11 @@ class Progress:
             critic_loss=counters.get("critic_loss"),
             wall_seconds=now - self.started,
             actors=len(self.of("actor")),
-            rejected=rejected,
-            lost=lost,
-            restarts=self.restarts + self.replaced_actors(),
-            stalled_seconds=max(counters.get("stalled_seconds", 0.0), 0.0),
+            # Every instance's own count, the launcher's among them (it publishes a status like every service).
+            rejected=rejected(self.statuses.values()),
+            lost=lost_episodes(learner),
+            restarts=restarts(self.statuses.values(), supervised=self.restarts),
+            stalled_seconds=stalled_seconds(learner),
             eta_seconds=eta,
         )
 

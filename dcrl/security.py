@@ -606,8 +606,8 @@ def start_commands(written: Written) -> list[str]:
         f"actor       dcrl actor {flags(Role.ACTOR)} --env ENV --n N --first-id ID",
         f"operator    any Zenoh client opened with {files.config(Role.OPERATOR)}: reads status, metrics and presence, "
         f"may put a stop message on {keys.stop}",
-        f"monitor     any Zenoh client opened with {files.config(Role.MONITOR)}: reads {keys.all_status} and "
-        f"{keys.all_metrics}, nothing else",
+        f"monitor     dcrl status {flags(Role.MONITOR)}   (or any Zenoh client opened with it: reads "
+        f"{keys.all_status} and {keys.all_metrics}, nothing else)",
     ]
 
 

@@ -76,7 +76,7 @@ def test_envs_lists_every_task_with_its_goal_space_and_source():
 
 def test_every_service_command_says_what_it_does():
     commands = typer.main.get_command(app).commands
-    for name in ("train", "actor", "learner", "curriculum", "router", "envs"):
+    for name in ("train", "actor", "learner", "curriculum", "router", "status", "envs"):
         summary = " ".join((commands[name].help or "").split())
         assert len(summary) > 30, name
         result = CliRunner().invoke(app, [name, "--help"], terminal_width=200)

@@ -472,6 +472,33 @@ def test_a_monitor_reads_status(network):
     assert statuses[0].service == "learner" and statuses[0].counters["env_steps"] == 5.0
 
 
+@pytest.mark.process
+def test_dcrl_status_with_the_monitor_config_sees_every_role_through_the_secured_router(network, processes):
+    publishers = {role: network.client(role) for role in ("learner", "curriculum", "actor")}
+    stop = threading.Event()
+
+    def report() -> None:  # each role's status, about 2 Hz, as its service would
+        while not stop.wait(0.5):
+            for role, session in publishers.items():
+                counters = {"env_steps": 100.0, "policy_version": 3.0} if role != "curriculum" else {}
+                session.put(KEYS.status(role, "0"), encode_status(Status(role, "0", time.time(), counters)))
+
+    reporter = threading.Thread(target=report, daemon=True)
+    reporter.start()
+    try:
+        command = [sys.executable, "-m", "dcrl", "status", "--run", RUN, "--once", "--json", "--wait", "3",
+                   "--zenoh-config", str(network.secrets / "monitor.json5")]  # fmt: skip
+        result = processes.run(command, timeout=120)
+    finally:
+        stop.set()
+        reporter.join()
+        network.release(*publishers.values())
+    assert result.returncode == 0, f"{result.stdout}\n{result.stderr}"
+    view = json.loads(result.stdout)
+    assert view["healthy"] is True
+    assert {row["service"]: row["present"] for row in view["services"]} == dict.fromkeys(publishers, True)
+
+
 def refused(network: Network, config: dict[str, Any]) -> None:
     with pytest.raises(SessionError):  # the session does not open
         network.client("monitor", config)
