@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 from collections.abc import Iterator
 
@@ -9,6 +10,12 @@ import pytest
 import zenoh
 
 from .harness import ProcessOwner
+
+# glfw's import (MuJoCo's viewer, reached by the first env a test makes) starts a Python process to probe the GLFW
+# library's version: made here, once for the session, so that the fast tier's guard below does not depend on which
+# test happens to import it first.
+with contextlib.suppress(ImportError):
+    import glfw  # noqa: F401
 
 PROCESS_HINT = (
     "starts a process or opens a Zenoh session: mark it @pytest.mark.process (or use the `processes` fixture), "
@@ -29,11 +36,30 @@ def _fast_tier_starts_no_process(request: pytest.FixtureRequest, monkeypatch: py
     if request.node.get_closest_marker("process") is not None or request.node.get_closest_marker("slow") is not None:
         return
 
+    popen = subprocess.Popen.__init__
+
     def refuse(*args: object, **kwargs: object) -> None:
         raise AssertionError(f"{request.node.nodeid} {PROCESS_HINT}")
 
-    monkeypatch.setattr(subprocess.Popen, "__init__", refuse)
+    def refuse_all_but_library_probes(self: subprocess.Popen, command: object, *args: object, **kwargs: object) -> None:
+        if _program(command) in LIBRARY_PROBES:
+            popen(self, command, *args, **kwargs)  # type: ignore[arg-type]
+            return
+        refuse()
+
+    monkeypatch.setattr(subprocess.Popen, "__init__", refuse_all_but_library_probes)
     monkeypatch.setattr(zenoh, "open", refuse)
+
+
+LIBRARY_PROBES = {"ldconfig", "gcc", "cc", "ld", "objdump"}
+"""What ctypes.util.find_library runs to find a shared library (MuJoCo's first import looks for GLFW with it): a
+probe of the system, not a process of the test's own."""
+
+
+def _program(command: object) -> str:
+    first = command if isinstance(command, str | bytes) else next(iter(command), "")  # type: ignore[call-overload]
+    text = first.decode() if isinstance(first, bytes) else str(first)
+    return text.split()[0].rsplit("/", 1)[-1] if text.split() else ""
 
 
 @pytest.fixture
