@@ -721,8 +721,17 @@ def plot(
         bool,
         typer.Option("--skip-empty", help="Leave out runs without test results (default: refuse them) and list them."),
     ] = False,
+    metric: Annotated[
+        str,
+        typer.Option(
+            "--metric",
+            help="The metrics.csv column to draw: test_success, mean_q, critic_loss, actor_loss or train_success. "
+            "Default: test_success.",
+            show_default=False,
+        ),
+    ] = "test_success",
 ) -> None:
-    """Plot learning curves of run folders: mean test success +- standard error across seeds.
+    """Plot learning curves of run folders: mean test success (or --metric) +- standard error across seeds.
 
     One curve per task, strategy and settings (runs that differ only by seed), one panel per task; prints what each
     curve grouped. Runs of different settings are never averaged unless --merge-settings.
@@ -735,7 +744,7 @@ def plot(
     runs, empty = [], []
     for run_dir in run_dirs:
         try:
-            runs.append(read_run(run_dir))
+            runs.append(read_run(run_dir, metric))
         except EmptyRunError:
             empty.append(str(run_dir))
         except ValueError as error:
@@ -758,7 +767,7 @@ def plot(
         typer.echo("--merge-settings: runs of one task and strategy are averaged across their settings")
     for curve in curves:
         typer.echo(describe(curve))
-    plot_curves(curves, title, out, epoch_env_steps)
+    plot_curves(curves, title, out, epoch_env_steps, metric)
     typer.echo(f"wrote {out}")
 
 

@@ -66,7 +66,7 @@ class Run:
     strategy: str
     seed: int
     settings: tuple[tuple[str, Any], ...]  # (dotted key, value), sorted by key; IGNORED_SETTINGS and the key left out
-    points: tuple[tuple[int, float], ...]  # (env_steps, test_success), one per evaluation
+    points: tuple[tuple[int, float], ...]  # (env_steps, the metric: test success unless asked), one per evaluation
 
 
 @dataclass(frozen=True)
@@ -122,18 +122,33 @@ def flat_settings(config: Mapping[str, Any]) -> dict[str, Any]:
     return {key: value for key, value in flat.items() if key not in IGNORED_SETTINGS}
 
 
-def make_run(folder: Path, config: Mapping[str, Any], rows: Sequence[Mapping[str, float]]) -> Run:
-    """A run from its config (config.json's layout) and its metrics rows; `EmptyRunError` when it has no row."""
+METRICS = {
+    "test_success": "test success rate",
+    "mean_q": "mean Q(s, a, g) over the epoch's batches",
+    "critic_loss": "critic loss, the epoch's mean",
+    "actor_loss": "actor loss, the epoch's mean",
+    "train_success": "training success rate",
+}
+"""The metrics.csv columns a figure can draw, with the axis label of each; test success is the learning curve."""
+
+
+def make_run(
+    folder: Path, config: Mapping[str, Any], rows: Sequence[Mapping[str, float]], metric: str = "test_success"
+) -> Run:
+    """A run from its config (config.json's layout) and its metrics rows, its points the `metric` column's values;
+    `EmptyRunError` when it has no row."""
     if not rows:
         raise EmptyRunError(f"{folder} has no test results yet (metrics.csv holds no row)")
+    if metric not in METRICS:
+        raise ValueError(f"metric {metric!r}; allowed: {', '.join(METRICS)}")
     settings = flat_settings(config)
     env_id = str(settings.pop(TASK_KEY))
     strategy = str(settings.pop(STRATEGY_KEY))
-    points = tuple((int(row["env_steps"]), float(row["test_success"])) for row in rows)
+    points = tuple((int(row["env_steps"]), float(row[metric])) for row in rows)
     return Run(folder, env_id, strategy, int(config["seed"]), tuple(sorted(settings.items())), points)
 
 
-def read_run(folder: Path) -> Run:
+def read_run(folder: Path, metric: str = "test_success") -> Run:
     """The run in `folder`; `EmptyRunError` when it has no test results, ValueError when a file is not a run's."""
     config_file = folder / "config.json"
     if not config_file.is_file():
@@ -150,7 +165,7 @@ def read_run(folder: Path) -> Run:
         rows = read_metrics(folder)
     except (ValueError, KeyError, TypeError) as error:
         raise ValueError(f"{folder / 'metrics.csv'} cannot be read: {error!r}") from None
-    return make_run(folder, config, rows)
+    return make_run(folder, config, rows, metric)
 
 
 def group_runs(runs: Iterable[Run], merge_settings: bool = False) -> list[Group]:
@@ -409,6 +424,7 @@ def draw_curves(
     epoch_env_steps: int | None = None,
     task_order: Sequence[str] | None = None,
     colors: Mapping[str, str] | None = None,
+    metric: str = "test_success",
 ) -> Figure:
     """The figure of the curves: one panel per task, each curve its mean and a band of +- one standard error.
 
@@ -457,10 +473,11 @@ def draw_curves(
         axes.set_xlabel(f"epoch ({epoch_env_steps:,d} env steps)" if epoch_env_steps else "env steps")
         if not epoch_env_steps:  # 1,000,000 as "1M", 400,000 as "400k": whole numbers of env steps overlap
             axes.xaxis.set_major_formatter(FuncFormatter(lambda value, _position: short_count(value)))
-        axes.set_ylim(-0.02, 1.02)
+        if metric.endswith("success"):
+            axes.set_ylim(-0.02, 1.02)
         axes.grid(alpha=0.3)
         axes.legend(loc="upper left", fontsize="small")
-    grid[0][0].set_ylabel("test success rate (mean ± s.e.)")
+    grid[0][0].set_ylabel(f"{METRICS[metric]} (mean ± s.e.)")
     if title and len(by_task) > 1:
         figure.suptitle(title)
     figure.tight_layout()
@@ -475,9 +492,11 @@ def short_count(value: float) -> str:
     return f"{value:g}"
 
 
-def plot_curves(curves: Sequence[Curve], title: str, out: Path, epoch_env_steps: int | None = None) -> None:
+def plot_curves(
+    curves: Sequence[Curve], title: str, out: Path, epoch_env_steps: int | None = None, metric: str = "test_success"
+) -> None:
     """A PNG or PDF (by `out`'s suffix) of `draw_curves`."""
-    figure = draw_curves(curves, title, epoch_env_steps)
+    figure = draw_curves(curves, title, epoch_env_steps, metric=metric)
     import matplotlib.pyplot as plt  # after draw_curves chose the Agg backend
 
     out.parent.mkdir(parents=True, exist_ok=True)

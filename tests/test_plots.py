@@ -412,3 +412,24 @@ def test_env_step_ticks_are_short_counts():
     assert [short_count(v) for v in (0, 500, 20_000, 400_000, 1_000_000, 1_500_000)] == [
         "0", "500", "20k", "400k", "1M", "1.5M"
     ]  # fmt: skip
+
+
+def test_plot_draws_another_metrics_column_on_request_and_refuses_an_unknown_one(tmp_path, saved_figures):
+    folder = write_run(tmp_path / "q-s0", HER, [0.1, 0.2, 0.4])
+    lines = (folder / "metrics.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    q = header.index("mean_q")
+    rewritten = [lines[0]]
+    for value, line in zip((-5.0, -7.5, -6.0), lines[1:], strict=True):
+        cells = line.split(",")
+        cells[q] = str(value)
+        rewritten.append(",".join(cells))
+    (folder / "metrics.csv").write_text("\n".join(rewritten) + "\n")
+    result = invoke(folder, "--out", tmp_path / "q.png", "--metric", "mean_q")
+    assert result.exit_code == 0, result.output
+    (figure,) = saved_figures
+    (axes,) = figure.axes
+    assert list(axes.get_lines()[0].get_ydata()) == [-5.0, -7.5, -6.0]  # the Q column, not the test success
+    assert axes.get_ylabel().startswith("mean Q") and axes.get_ylim()[0] < -7.5
+    unknown = invoke(folder, "--out", tmp_path / "x.png", "--metric", "q")
+    assert unknown.exit_code == 2 and "metric 'q'; allowed: test_success, mean_q" in unknown.output
