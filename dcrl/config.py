@@ -343,6 +343,10 @@ class ScheduleConfig:
     eval_episodes: int = setting(10, "Test episodes per epoch.", integer_at_least(1))
     broadcast_every_updates: int = setting(40, "Updates between weight broadcasts.", integer_at_least(1))
     checkpoint_every_env_steps: int = setting(50_000, "Env steps between checkpoints.", integer_at_least(1))
+    resume_every_env_steps: int = setting(
+        15_000, "Env steps between resume checkpoints: the most a crash loses.", integer_at_least(1)
+    )
+    """Besides the resume checkpoint of every epoch; each writes only the replay's episodes since the last one."""
     stall_after_seconds: float = setting(
         120.0, "Seconds without an inserted env step that count as a stall.", number_above(0)
     )

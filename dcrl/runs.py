@@ -13,8 +13,11 @@ Layout of `<run_dir>/`:
     checkpoints/       resume checkpoints (below) and learner checkpoints without replay, `step_<env_steps>.pt`
     logs/              each service's log (embedded runs)
 
-Resume checkpoints hold the whole state of a run (replay included) and are rewritten after every epoch and at
-stop: `resume.pt` of a serial run, `learner-resume.pt` and `curriculum-resume.pt` of a distributed one.
+Resume checkpoints hold the whole state of a run and are rewritten after every epoch, every
+`schedule.resume_every_env_steps` between them, and at stop: `resume.pt` of a serial run, `learner-resume.pt` and
+`curriculum-resume.pt` of a distributed one. The replay of `resume.pt` and `learner-resume.pt` lies beside them in
+segment files, `resume-replay/` and `learner-resume-replay/`, each checkpoint adding the episodes inserted since
+the last (`services/learner/segments.py`).
 """
 
 from __future__ import annotations
@@ -279,7 +282,7 @@ class RunFolder:
 
     @property
     def resume_checkpoint(self) -> Path:
-        """The checkpoint `--resume` continues from: the whole state of the run, rewritten after every epoch."""
+        """The checkpoint `--resume` continues from: the whole state of the run, its replay in `resume-replay/`."""
         return self.checkpoints / SERIAL_CHECKPOINT
 
     def log_epoch(self, metrics: EpochMetrics) -> None:

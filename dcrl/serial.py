@@ -142,6 +142,8 @@ class SerialTrainer:
         self.loop.save_learner_checkpoint_if_due()
         if not self.loop.evaluation_due:
             self._between_rounds = True
+            if self.loop.resume_checkpoint_due:
+                self.save_resume_checkpoint()
             return None
         metrics = self.evaluate()
         self.history.append(metrics)
@@ -161,7 +163,8 @@ class SerialTrainer:
         after every round (the progress rows between epochs); both only read the trainer, so what they show never
         changes what the run computes. Each epoch and the end are logged at INFO on `dcrl.serial`.
 
-        A run folder gets a resume checkpoint after every epoch and when the loop ends, however it ends between
+        A run folder gets a resume checkpoint after every epoch, after the round that completes each
+        `schedule.resume_every_env_steps` since the last one, and when the loop ends, however it ends between
         rounds (budget, target, `stop_early`), so `dcrl train --resume` continues from exactly there.
         """
         try:
@@ -210,7 +213,9 @@ class SerialTrainer:
             "goal_recorder": self.goal_recorder.state_dict(),
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: dict[str, Any], checkpoints: Path | None = None) -> None:
+        """Continue from `state_dict` as a resume checkpoint holds it; its replay segments are in `checkpoints` (the
+        checkpoint's folder; default: the run folder's)."""
         if state.get("format") != SERIAL_CHECKPOINT_FORMAT:
             raise ValueError(f"not a serial-trainer checkpoint of format {SERIAL_CHECKPOINT_FORMAT}")
         saved = RunConfig.from_dict(state["config"])
@@ -219,7 +224,7 @@ class SerialTrainer:
                 f"the checkpoint is of {saved.env_id} with {saved.actor.n_actors} actors; this trainer runs "
                 f"{self.config.env_id} with {self.config.actor.n_actors}: resume with the run's own config.json"
             )
-        self.loop.load_state_dict(state)
+        self.loop.load_state_dict(state, checkpoints)
         self.strategy.load_state_dict(state["strategy"])
         self.snapshot = snapshot_from_state(state["snapshot"])
         self.policy = Policy.from_snapshot(self.snapshot, self.task, self.config.ddpg)
@@ -238,8 +243,8 @@ class SerialTrainer:
     def resume(self, path: Path) -> None:
         """Continue from the checkpoint file `path` (a run folder's checkpoints/resume.pt)."""
         try:
-            self.load_state_dict(load_checkpoint(path))
-        except (KeyError, ValueError, TypeError) as error:
+            self.load_state_dict(load_checkpoint(path), path.parent)
+        except (KeyError, ValueError, TypeError, FileNotFoundError) as error:
             raise ValueError(f"cannot resume from {path}: {error}") from error
 
     def close(self) -> None:

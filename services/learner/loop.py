@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from dcrl.agent.policy import Policy
@@ -31,6 +32,7 @@ from dcrl.seeding import evaluation_env_seed, evaluation_rng
 
 from .learner import Learner
 from .rate_limiter import run_rate_limiter
+from .segments import ReplaySegments, segment_folder
 
 
 class TrainingLoop:
@@ -48,6 +50,8 @@ class TrainingLoop:
         self.test_success = 0.0
         self.last_eval_steps = -1
         self.next_checkpoint = self.config.schedule.checkpoint_every_env_steps
+        self.next_resume_checkpoint = self.config.schedule.resume_every_env_steps
+        self.replay_segments = ReplaySegments()
         self.tally = EpochTally()
         self.update_window = UpdateWindowTally(0, self.config.schedule.broadcast_every_updates)
         self.seconds_before = 0.0  # wall time of the run before this process resumed it
@@ -144,19 +148,35 @@ class TrainingLoop:
             self.learner.save(self.run_folder.checkpoint_path(self.env_steps), include_replay=False)
             self.next_checkpoint += self.config.schedule.checkpoint_every_env_steps
 
+    @property
+    def resume_checkpoint_due(self) -> bool:
+        """`resume_every_env_steps` have gone in since the last resume checkpoint: the most a crash may lose."""
+        return self.env_steps >= self.next_resume_checkpoint
+
     def save_resume_checkpoint(self, file_name: str, state: Callable[[], dict[str, Any]]) -> None:
         """Write `state()` (the caller's whole state, this loop's `state_dict` in it) as the run folder's resume
-        checkpoint `file_name`, unless the one written last holds this very moment: the replay is big."""
+        checkpoint `file_name`, unless the one written last holds this very moment.
+
+        The replay goes first, incrementally: the episodes inserted since the last resume checkpoint into a segment
+        file, which the checkpoint lists with the older segments the ring still holds (`segments.py`); segments no
+        longer listed are deleted once the checkpoint is on disk."""
         moment = (self.env_steps, self.learner.updates, self.last_eval_steps)
-        if self.run_folder is not None and moment != self._saved_at:
-            save_atomically(state(), self.run_folder.checkpoints / file_name)
-            self._saved_at = moment
+        if self.run_folder is None or moment == self._saved_at:
+            return
+        path = self.run_folder.checkpoints / file_name
+        folder = segment_folder(path)
+        manifest = self.replay_segments.write(self.learner.buffer, folder)
+        save_atomically({**state(), "replay_segments": manifest}, path)
+        self.replay_segments.commit(manifest, folder)
+        self._saved_at = moment
+        self.next_resume_checkpoint = self.env_steps + self.config.schedule.resume_every_env_steps
 
     def state_dict(self) -> dict[str, Any]:
-        """The learner (replay included), the limiter, every counter, the open epoch's tally and the evaluation's
-        generators: tensors and plain values, loadable with torch.load(weights_only=True)."""
+        """The learner (its replay aside), the limiter, every counter, the open epoch's tally and the evaluation's
+        generators: tensors and plain values, loadable with torch.load(weights_only=True). The replay is not in it:
+        `save_resume_checkpoint` writes it as segment files and adds their list."""
         return {
-            "learner": self.learner.state_dict(include_replay=True),
+            "learner": self.learner.state_dict(include_replay=False),
             "limiter": self.limiter.state_dict(),
             "env_steps": self.env_steps,
             "episodes": self.episodes,
@@ -169,8 +189,17 @@ class TrainingLoop:
             "wall_seconds": self.wall_seconds,
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: dict[str, Any], checkpoints: Path | None = None) -> None:
+        """Continue from a resume checkpoint's `state`; its replay segments are read from beside it, in the folder
+        `checkpoints` (default: the run folder's). A checkpoint that holds its whole replay in the learner's state
+        (written before segments) loads as well; the next resume checkpoint then writes that replay as a segment."""
         self.learner.load_state_dict(state["learner"])
+        if "replay_segments" in state:
+            if checkpoints is None:
+                if self.run_folder is None:
+                    raise ValueError("the checkpoint's replay is in segment files: give the folder they are in")
+                checkpoints = self.run_folder.checkpoints
+            self.replay_segments.load(self.learner.buffer, state["replay_segments"], checkpoints)
         self.limiter.load_state_dict(state["limiter"])
         self.env_steps = int(state["env_steps"])
         self.episodes = int(state["episodes"])
@@ -185,6 +214,7 @@ class TrainingLoop:
         # Windows are for TensorBoard only, so not saved: the first one of a resumed run starts at the checkpoint.
         self.update_window = UpdateWindowTally(self.learner.updates, self.config.schedule.broadcast_every_updates)
         self._saved_at = (self.env_steps, self.learner.updates, self.last_eval_steps)
+        self.next_resume_checkpoint = self.env_steps + self.config.schedule.resume_every_env_steps
 
     def close(self) -> None:
         self.eval_env.close()

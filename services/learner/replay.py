@@ -94,6 +94,12 @@ class EpisodeReplayBuffer:
             "goal": torch.from_numpy(self.goal[:stored]),
         }
 
+    def set_position(self, episodes_inserted: int) -> None:
+        """Set the ring's position after its slots were filled from a checkpoint's segments."""
+        if episodes_inserted < 0:
+            raise ValueError(f"a ring position of {episodes_inserted} episodes: it must be >= 0")
+        self._episodes_inserted = episodes_inserted
+
     def load_state_dict(self, state: dict[str, torch.Tensor | int]) -> None:
         if state["capacity_episodes"] != self.capacity_episodes:
             raise ValueError(

@@ -247,6 +247,8 @@ class LearnerService:
             if loop.evaluation_due:
                 self.evaluate()
                 self.save_resume_checkpoint()
+            elif loop.resume_checkpoint_due:  # between the epochs' checkpoints: a crash loses no more than this
+                self.save_resume_checkpoint()
             loop.save_learner_checkpoint_if_due()
             self.warn_if_stalled()
             self.runtime.publish_status(self.status())
@@ -259,7 +261,8 @@ class LearnerService:
     # --- resume ----------------------------------------------------------------------------------------------------
 
     def save_resume_checkpoint(self) -> None:
-        """The loop's whole state (replay included) and the incarnation, so `dcrl learner --resume` continues the run.
+        """The loop's whole state (its replay as segment files beside it) and the incarnation, so
+        `dcrl learner --resume` continues the run.
 
         Episodes waiting in the inbox are not saved: they were never inserted, so no counter has seen them.
         """
