@@ -124,9 +124,9 @@ def flat_settings(config: Mapping[str, Any]) -> dict[str, Any]:
 
 METRICS = {
     "test_success": "test success rate",
-    "mean_q": "mean Q(s, a, g) over the epoch's batches",
-    "critic_loss": "critic loss, the epoch's mean",
-    "actor_loss": "actor loss, the epoch's mean",
+    "mean_q": "mean Q of the epoch's batches",
+    "critic_loss": "critic loss (epoch mean)",
+    "actor_loss": "actor loss (epoch mean)",
     "train_success": "training success rate",
 }
 """The metrics.csv columns a figure can draw, with the axis label of each; test success is the learning curve."""
