@@ -14,6 +14,8 @@ from dcrl.envs import task_spec
 from dcrl.errors import ConfigError
 from dcrl.services.learner import DDPG, TransitionBatch
 
+from .test_learner import random_batch as learner_batch
+
 torch.set_num_threads(1)
 
 PUSH = task_spec("FetchPush-v4")
@@ -22,14 +24,8 @@ CPU_HAS_BF16 = bool(dcrl.config.cpu_flags() & {"avx512_bf16", "amx_bf16"})
 needs_bf16 = pytest.mark.skipif(not CPU_HAS_BF16, reason="this CPU has no native bf16 (avx512_bf16 or amx_bf16)")
 
 
-def random_batch(rng: np.random.Generator, size: int = 256) -> TransitionBatch:
-    return TransitionBatch(
-        observation=rng.normal(0, 1, (size, PUSH.observation_dim)).astype(np.float32),
-        action=rng.uniform(-1, 1, (size, PUSH.action_dim)).astype(np.float32),
-        reward=-(rng.random(size) < 0.7).astype(np.float32),
-        next_observation=rng.normal(0, 1, (size, PUSH.observation_dim)).astype(np.float32),
-        goal=rng.normal(0, 1, (size, PUSH.goal_dim)).astype(np.float32),
-    )
+def random_batch(rng: np.random.Generator) -> TransitionBatch:
+    return learner_batch(rng, size=256)
 
 
 @pytest.mark.parametrize("flags", [{"avx512_bf16"}, {"amx_bf16", "avx512f"}])
