@@ -978,6 +978,34 @@ def test_slurm_submits_every_unfinished_run_as_one_array_and_records_the_job_ids
     assert "skip    FetchReach-v4-her-s4: already submitted as job 100_3" in again.output
 
 
+def test_slurm_jobs_without_accounting_are_followed_through_squeue(tmp_path, monkeypatch):
+    """sacct fails on a cluster without accounting (submitit's state: UNKNOWN): a job squeue lists still waits, and
+    `--wait` ends once squeue lists none of the jobs without a result (one cancelled before it ran, say)."""
+    import submitit
+
+    from dcrl.experiment import queue
+
+    listed: set[str] | None = {"7_1"}
+    monkeypatch.setattr(queue, "_slurm_queued", lambda job_ids: None if listed is None else listed & set(job_ids))
+
+    class Job:
+        def __init__(self, job_id, done=False):
+            self.job_id, self.state, self._done = job_id, "UNKNOWN", done
+
+        def done(self):
+            return self._done
+
+    monkeypatch.setattr(submitit, "SlurmJob", lambda folder, job_id: Job(job_id))
+    grid = load_grid(write_grid(tmp_path, FOUR))
+    assert queue._slurm_job_waiting(grid, "7_1") and not queue._slurm_job_waiting(grid, "7_0")
+    jobs = [Job("7_0", done=True), Job("7_1")]
+    assert queue._slurm_jobs_open(jobs)
+    listed = None  # squeue does not answer: still waiting
+    assert queue._slurm_jobs_open(jobs)
+    listed = set()
+    assert not queue._slurm_jobs_open(jobs)
+
+
 @pytest.mark.process
 def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued(hand_made, monkeypatch):
     """submitit calls `checkpoint` on its signal before a time limit: the run gets SIGTERM (a stand-in for `dcrl

@@ -13,6 +13,7 @@ import fnmatch
 import os
 import shlex
 import signal
+import subprocess
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -30,6 +31,10 @@ from dcrl.runs import lock_holder
 
 # submitit's LocalExecutor stops a job after 2 minutes unless told otherwise; a run of the grid may take days.
 LOCAL_TIMEOUT_MIN = 60 * 24 * 30
+# How often `run --executor slurm --wait` looks at its jobs (a result file each, one squeue for all).
+SLURM_POLL_S = 10
+# The states of a Slurm job that is still to run or running, as sacct names them.
+SLURM_WAITING = ("PENDING", "RUNNING", "REQUEUED", "CONFIGURING", "RESIZING", "SUSPENDED")
 
 
 def selected_runs(grid: Grid, only: Sequence[str] | None) -> list[GridRun]:
@@ -320,8 +325,8 @@ def submit_slurm(grid: Grid, runs: Sequence[GridRun], wait: bool) -> int:
     if not wait:
         return 0
     try:
-        while not all(job.done() for job in jobs):
-            time.sleep(30)
+        while _slurm_jobs_open(jobs):
+            time.sleep(SLURM_POLL_S)
     except KeyboardInterrupt:
         typer.echo("stopped waiting; the jobs go on (scancel stops them, each with a checkpoint)")
         return 130
@@ -332,12 +337,45 @@ def submit_slurm(grid: Grid, runs: Sequence[GridRun], wait: bool) -> int:
     return print_summary(grid, runs, outcomes, [], interrupted=False)
 
 
+def _slurm_jobs_open(jobs: Sequence[Any]) -> bool:
+    """Whether a submitit job of `jobs` may still run: it wrote no result and squeue still lists it. A job cancelled
+    before it wrote its result is done by squeue alone: submitit asks sacct, which a cluster without accounting
+    does not answer (submitit then waits for ever)."""
+    open_jobs = [job for job in jobs if not job.done()]
+    if not open_jobs:
+        return False
+    queued = _slurm_queued([str(job.job_id) for job in open_jobs])
+    return queued is None or bool(queued)
+
+
+def _slurm_queued(job_ids: Sequence[str]) -> set[str] | None:
+    """The ids of `job_ids` that squeue lists among this user's jobs (pending, requeued, running, completing; an
+    array task as `<array>_<task>`); None when squeue does not answer. All of the user's jobs, not `--jobs`, which
+    fails on an id Slurm has forgotten."""
+    try:
+        listed = subprocess.run(
+            ["squeue", "--me", "--noheader", "--array", "--format=%i"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=True,
+        ).stdout.split()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return set(listed) & set(job_ids)
+
+
 def _slurm_job_waiting(grid: Grid, job_id: str) -> bool:
-    """Whether a recorded Slurm job is still queued or running (sacct); unknown counts as not."""
+    """Whether a recorded Slurm job is still queued or running: sacct's state, else (no accounting) whether squeue
+    lists it; unknown to both counts as not."""
     try:
         import submitit
 
         state = submitit.SlurmJob(folder=grid.out / "submitit", job_id=job_id).state
     except Exception:
+        state = "UNKNOWN"
+    if state in SLURM_WAITING:
+        return True
+    if state != "UNKNOWN":
         return False
-    return state in ("PENDING", "RUNNING", "REQUEUED", "CONFIGURING", "RESIZING", "SUSPENDED")
+    return job_id in (_slurm_queued([job_id]) or set())

@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from dcrl.experiment.folders import FolderProgress, Outcome, is_finished, read_progress
+from dcrl.experiment.folders import Executor, FolderProgress, Outcome, is_finished, read_progress
 from dcrl.experiment.grid import Grid, GridRun
 from dcrl.experiment.state import StateFile, StateRecord, holder_text, run_holder
 
@@ -34,7 +34,8 @@ def run_state(
     progress: FolderProgress, finished: bool, holder: Mapping[str, Any] | None, record: StateRecord | None
 ) -> tuple[RunState, str]:
     """A run's state: finished (its folder), running (a process holds its lock), failed (its last attempt, per the
-    state file), interrupted (progress or a checkpoint, not running), else pending; with a note saying more."""
+    state file), interrupted (progress or a checkpoint, not running), else pending; with a note saying more (the
+    Slurm job that last ran an interrupted run: requeued after its time limit, or cancelled)."""
     if finished:
         return RunState.FINISHED, ""
     if holder is not None:
@@ -42,10 +43,17 @@ def run_state(
     if record is not None and record.outcome is Outcome.FAILED:
         return RunState.FAILED, f"{failure_reason(record)}; log {record.log or ''}"
     if progress.epochs or progress.serial_checkpoint or progress.learner_checkpoint:
-        return RunState.INTERRUPTED, ""
+        return RunState.INTERRUPTED, slurm_job_note(record)
     if record is not None and record.outcome is Outcome.SUBMITTED:
         return RunState.PENDING, f"job {record.job_id}"
     return RunState.PENDING, ""
+
+
+def slurm_job_note(record: StateRecord | None) -> str:
+    """`job <id>` for a run that a Slurm job ran last (requeued after its time limit, or cancelled), else empty."""
+    if record is None or record.executor is not Executor.SLURM or not record.job_id:
+        return ""
+    return f"job {record.job_id}"
 
 
 def failure_reason(record: StateRecord | None) -> str:
