@@ -51,9 +51,9 @@ def _fast_tier_starts_no_process(request: pytest.FixtureRequest, monkeypatch: py
     monkeypatch.setattr(zenoh, "open", refuse)
 
 
-LIBRARY_PROBES = {"ldconfig", "gcc", "cc", "ld", "objdump"}
-"""What ctypes.util.find_library runs to find a shared library (MuJoCo's first import looks for GLFW with it): a
-probe of the system, not a process of the test's own."""
+LIBRARY_PROBES = {"ldconfig", "gcc", "cc", "ld", "objdump", "lscpu"}
+"""What ctypes.util.find_library runs to find a shared library (MuJoCo's first import looks for GLFW with it) and
+what loky (scikit-learn's) runs to count physical cores: probes of the system, not processes of the test's own."""
 
 
 def _program(command: object) -> str:
