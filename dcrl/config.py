@@ -1,6 +1,6 @@
 """One typed configuration for a run: every service and the serial trainer are built from a `RunConfig`.
 
-Defaults hold the paper's setup (Section V.B) with one worker's schedule (the `single-worker` preset, README
+Defaults hold the paper's setup (Section V.B) with one worker's schedule (the `single-worker` preset, docs/usage.md,
 "Presets"). `validate` refuses a bad value at start with a message that names it and says what is allowed;
 `from_dict` refuses unknown keys the same way, so a typo in a config file is an error, not a silently ignored
 setting.
@@ -564,7 +564,7 @@ def cpu_flags() -> set[str]:
 
 
 def shown_defaults() -> dict[str, str]:
-    """Each setting's default as --help and the README show it, by name: what each preset gives the default task.
+    """Each setting's default as --help and docs/settings.md show it, by name: what each preset gives the default task.
 
     Every command line starts from a preset (`DEFAULT_PRESET` unless --preset or the --config file names one), so a
     preset's value is the default a user gets; FetchSlide's own alpha is in alpha's help.
@@ -584,10 +584,10 @@ def shown_defaults() -> dict[str, str]:
     return shown
 
 
-def readme_settings_table() -> str:
-    """The README's table of every setting (`python -m dcrl.config` prints it; tests/test_config.py compares)."""
+def settings_reference_table() -> str:
+    """docs/settings.md's table of every setting (`python -m dcrl.config` prints it; tests/test_config.py compares)."""
     return settings_table(list(declared_settings(RunConfig)), shown_defaults())
 
 
 if __name__ == "__main__":
-    print(readme_settings_table(), end="")
+    print(settings_reference_table(), end="")

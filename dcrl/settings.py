@@ -3,7 +3,7 @@
 A setting is a field of one of `RunConfig`'s frozen dataclasses, declared with `setting(default, help, allowed)`:
 its default, one line of help and an `Allowed` (the values it admits, in words and as a test). From that one
 declaration come the check of a value (`check_setting`), the parsing of a config file's plain value (`Allowed.parse`),
-the command-line flag of every command that takes a config (dcrl/cli.py) and the README's settings table
+the command-line flag of every command that takes a config (dcrl/cli.py) and the settings table of docs/settings.md
 (`settings_table`).
 
 Why not pydantic (installed, and it would validate well): the section dataclasses are built, copied with
@@ -38,10 +38,10 @@ def _unchanged(raw: Any) -> Any:
 class Allowed:
     """The values a setting admits.
 
-    `words` say it in an error ("allowed: ..."), in --help and in the README; `admits` tests a value of the setting's
-    type; `parse` turns a config file's or a flag's plain value (a string for an enum or a path, an int for a float)
-    into that type and leaves anything it cannot parse as it is, for `admits` to refuse; `flag_type` is what the
-    command line parses a flag's text into.
+    `words` say it in an error ("allowed: ..."), in --help and in docs/settings.md; `admits` tests a value of the
+    setting's type; `parse` turns a config file's or a flag's plain value (a string for an enum or a path, an int for
+    a float) into that type and leaves anything it cannot parse as it is, for `admits` to refuse; `flag_type` is what
+    the command line parses a flag's text into.
     """
 
     words: str
@@ -252,7 +252,7 @@ def to_plain(value: Any) -> Any:
 
 
 def shown_default(entry: DeclaredSetting, per_preset: dict[str, Any]) -> str:
-    """A setting's default as --help and the README show it: its plain value under each preset (the command line's
+    """A setting's default as --help and docs/settings.md show it: its plain value under each preset (the command line's
     default preset first), the presets that agree named together, or one value where all of them agree."""
 
     def words(value: Any) -> str:
@@ -269,7 +269,7 @@ def shown_default(entry: DeclaredSetting, per_preset: dict[str, Any]) -> str:
 
 
 def settings_table(entries: list[DeclaredSetting], defaults: dict[str, str]) -> str:
-    """The README's table of settings (Markdown), one row per setting; `defaults` maps a name to its shown default."""
+    """docs/settings.md's table (Markdown), one row per setting; `defaults` maps a name to its shown default."""
 
     def cell(text: str) -> str:  # a | would end the cell, and <env> would read as an HTML tag
         return text.replace("|", "\\|").replace("<", "&lt;")

@@ -1,5 +1,5 @@
-"""The Python API: `dcrl.train` does what `dcrl train` does (one path: the command calls it), the README's example
-runs as written, logs/ holds INFO logs in both modes, and `import dcrl` stays light."""
+"""The Python API: `dcrl.train` does what `dcrl train` does (one path: the command calls it), the example in
+docs/usage.md runs as written, logs/ holds INFO logs in both modes, and `import dcrl` stays light."""
 
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ from dcrl.config import CurriculumConfig
 
 from .harness import ProcessOwner
 
-README = Path(__file__).parent.parent / "README.md"
-README_MARKER = "<!-- python api example: tests/test_api.py runs it -->"
+USAGE = Path(__file__).parent.parent / "docs" / "usage.md"
+USAGE_MARKER = "<!-- python api example: tests/test_api.py runs it -->"
 
 EXAMPLE = """\
 import dcrl
@@ -42,7 +42,7 @@ run_config, policy = dcrl.load_policy(result.run_dir)
 successes = play(run_config, policy, episodes=10, seed=run_config.seed)
 print(f"success rate {sum(successes) / len(successes):.2f}")
 """
-"""The README's example, verbatim; the test shrinks only its budget."""
+"""docs/usage.md's example, verbatim; the test shrinks only its budget."""
 
 TINY_BUDGET = '"schedule": {"total_env_steps": 600, "eval_every_env_steps": 300, "eval_episodes": 2}'
 
@@ -65,11 +65,11 @@ def tiny(run_dir: Path, steps: int = 600, **settings: object) -> dcrl.RunConfig:
     )
 
 
-def test_the_readme_example_runs_as_written(tmp_path, monkeypatch, capsys):
+def test_the_usage_example_runs_as_written(tmp_path, monkeypatch, capsys):
     assert EXAMPLE.count('"schedule": {"total_env_steps": 6000, "eval_every_env_steps": 2000}') == 1
     monkeypatch.chdir(tmp_path)  # its run folder, runs/reach-api, goes there
     exec(compile(EXAMPLE.replace('"schedule": {"total_env_steps": 6000, "eval_every_env_steps": 2000}', TINY_BUDGET),
-                 "README example", "exec"), {})  # fmt: skip
+                 "usage example", "exec"), {})  # fmt: skip
     output = capsys.readouterr().out
     assert "serial run of FetchReach-v4 (dcrl), seed 0: runs/reach-api" in output
     assert re.search(r"^\[\(300, [01]\.\d+\), \(600, [01]\.\d+\)\]$", output, re.MULTILINE), output
@@ -79,10 +79,10 @@ def test_the_readme_example_runs_as_written(tmp_path, monkeypatch, capsys):
     assert [path.name for path in (run / "logs").iterdir()] == ["serial.log"]
 
 
-def test_the_readme_shows_the_example_that_is_tested():
-    text = README.read_text()
-    assert README_MARKER in text, "README.md lost the marker above its Python API example"
-    block = text.split(README_MARKER, 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+def test_the_usage_doc_shows_the_example_that_is_tested():
+    text = USAGE.read_text()
+    assert USAGE_MARKER in text, "docs/usage.md lost the marker above its Python API example"
+    block = text.split(USAGE_MARKER, 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
     assert block == EXAMPLE
 
 

@@ -18,7 +18,7 @@ from dcrl.config import (
     Ranking,
     RunConfig,
     Strategy,
-    readme_settings_table,
+    settings_reference_table,
     shown_defaults,
 )
 from dcrl.errors import ConfigError
@@ -266,12 +266,13 @@ def test_help_shows_each_setting_with_its_default(name):
     assert "Default: FetchPush-v4." in text
 
 
-def test_the_readme_table_of_settings_is_the_declarations():
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+def test_the_documented_table_of_settings_is_the_declarations():
+    doc = (Path(__file__).parents[1] / "docs" / "settings.md").read_text()
     begin, end = "<!-- settings table: python -m dcrl.config -->\n", "<!-- end of settings table -->"
-    assert begin in readme and end in readme
-    table = readme.split(begin, 1)[1].split(end, 1)[0]
-    assert table == readme_settings_table(), "README's settings table is stale: paste `python -m dcrl.config` there"
+    assert begin in doc and end in doc
+    table = doc.split(begin, 1)[1].split(end, 1)[0]
+    stale = "docs/settings.md's settings table is stale: paste `python -m dcrl.config` there"
+    assert table == settings_reference_table(), stale
 
 
 def test_every_run_folder_config_of_an_older_version_still_loads(tmp_path):

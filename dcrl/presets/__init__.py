@@ -16,8 +16,8 @@ from typing import Any
 from dcrl.errors import ConfigError
 
 DEFAULT_PRESET = "paper"
-"""What `dcrl train` runs without --preset: the paper's schedule, measured to learn FetchPush (README, docs/results.md);
-`fast` learns it in fewer env steps but is not the paper's algorithm, so it is opt-in."""
+"""What `dcrl train` runs without --preset: the paper's schedule, measured to learn FetchPush (docs/usage.md,
+docs/results.md); `fast` learns it in fewer env steps but is not the paper's algorithm, so it is opt-in."""
 
 
 def preset_names() -> list[str]:
