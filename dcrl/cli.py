@@ -3,25 +3,23 @@
 Settings come from, in rising precedence: the defaults of `RunConfig`, a preset, a `--config` file (TOML or JSON, the
 layout of `config.json` in a run folder), then the flags. Every command that takes a config (`train`, `learner`,
 `curriculum`, `actor`) has a flag for every setting, made from the setting's declaration (dcrl/settings.py) by
-`ConfigCommand`. Every bad value is refused before anything starts.
+`takes_config`. Every bad value is refused before anything starts.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import inspect
 import json
 import os
 import sys
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from typer._click.core import Context as ClickContext  # typer vendors click: its Command's methods take this
-from typer._click.core import ParameterSource
-from typer.core import TyperCommand, TyperOption
-from typer.main import _get_param
-from typer.models import ParamMeta
 
 from dcrl import api
 from dcrl.config import RunConfig, shown_defaults
@@ -65,27 +63,23 @@ ConfigFile = Annotated[
 ]
 
 
-def setting_option(entry: DeclaredSetting, default: str) -> TyperOption:
-    """The flag of one setting, built by typer from a parameter as if it were written in a command's signature.
+def setting_parameter(entry: DeclaredSetting, default: str) -> inspect.Parameter:
+    """The flag of one setting, as the keyword parameter typer would read from a command's signature.
 
     Its default is None (not given), so only the flags a user gives override the preset and the --config file;
-    the help shows the default the command line really starts from. `_get_param` is typer's own conversion of a
-    parameter into its option, the one public commands go through; no public API takes a parameter list that is
-    only known at run time.
+    the help shows the default the command line really starts from.
     """
     allowed = entry.declaration.allowed
     flag = entry.flag
     declarations = [f"{flag}/--no-{flag.removeprefix('--')}"] if allowed.flag_type is bool else [flag]
     option = typer.Option(
-        None,
         *declarations,
         help=f"{entry.declaration.help} Allowed: {entry.declaration.words}. Default: {default}.",
         show_default=False,
         rich_help_panel="Settings (config.json: " + (entry.section or "top level") + ")",
     )
-    built = _get_param(ParamMeta(name=option_name(entry), default=option, annotation=allowed.flag_type | None))
-    assert isinstance(built, TyperOption)  # a typer.Option default makes an option, never an argument
-    return built
+    annotation = Annotated[allowed.flag_type | None, option]  # type: ignore[name-defined]  # a type known at run time
+    return inspect.Parameter(option_name(entry), inspect.Parameter.KEYWORD_ONLY, default=None, annotation=annotation)
 
 
 def option_name(entry: DeclaredSetting) -> str:
@@ -95,32 +89,37 @@ def option_name(entry: DeclaredSetting) -> str:
 
 SETTINGS = list(declared_settings(RunConfig))
 _SHOWN_DEFAULTS = shown_defaults()
-SETTING_OPTIONS = [setting_option(entry, _SHOWN_DEFAULTS[entry.name]) for entry in SETTINGS]
+SETTING_PARAMETERS = [setting_parameter(entry, _SHOWN_DEFAULTS[entry.name]) for entry in SETTINGS]
 
 GivenSettings = dict[str, tuple[DeclaredSetting, Any]]
 """The settings a command line gave, by name (`curriculum.alpha`): each with its declaration and plain value."""
 
 
-class ConfigCommand(TyperCommand):
-    """A command that takes a config: typer's command, plus one flag per setting.
+def takes_config(command: Callable[..., None]) -> Callable[..., None]:
+    """`command`, plus one flag per setting after its own options, for a command that takes a config.
 
-    The flags are parsed and shown in --help like the command's own options; before the command runs, their values
-    move out of its parameters into `given_settings(ctx)`, so a command's signature holds only its own options.
+    typer reads a command's options from its signature, so the flags are parameters of the returned function's
+    signature: parsed and shown in --help like the command's own. Before `command` runs, their values move out of
+    its keyword arguments into `given_settings(ctx)`, so its own signature holds only its own options and a `ctx`.
     """
+    own = inspect.signature(command, eval_str=True)
+    if "ctx" not in own.parameters:
+        raise TypeError(f"{command.__name__} takes a config, so it must take `ctx: typer.Context` for the settings")
 
-    def get_params(self, ctx: ClickContext) -> list[Any]:
-        params = super().get_params(ctx)
-        own = len(self.params)  # then click's --help, which stays last
-        return [*params[:own], *SETTING_OPTIONS, *params[own:]]
-
-    def invoke(self, ctx: ClickContext) -> Any:
+    @functools.wraps(command)
+    def with_settings(**arguments: Any) -> None:
         given: GivenSettings = {}
         for entry in SETTINGS:
-            value = ctx.params.pop(option_name(entry))
+            value = arguments.pop(option_name(entry))
             if value is not None:
                 given[entry.name] = (entry, to_plain(value))
-        ctx.meta[GIVEN_SETTINGS] = given
-        return super().invoke(ctx)
+        arguments["ctx"].meta[GIVEN_SETTINGS] = given
+        command(**arguments)
+
+    parameters = [*own.parameters.values(), *SETTING_PARAMETERS]
+    with_settings.__signature__ = own.replace(parameters=parameters)  # type: ignore[attr-defined]
+    with_settings.__annotations__ = {parameter.name: parameter.annotation for parameter in parameters}
+    return with_settings
 
 
 GIVEN_SETTINGS = "dcrl.given_settings"
@@ -182,18 +181,19 @@ def fail(message: str) -> typer.Exit:
     return typer.Exit(code=2)
 
 
-@app.command(cls=ConfigCommand)
+@app.command()
+@takes_config
 def train(
     ctx: typer.Context,
     config_file: ConfigFile = None,
     serial: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--serial",
             help="All components in one process, no Zenoh. Default: off: the services as processes; with --resume, "
             "the way the run was trained.",
         ),
-    ] = False,
+    ] = None,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -225,8 +225,8 @@ def train(
     or SIGTERM stopped it (with a checkpoint: continue with --resume), 1 when a service stopped for good.
     """
     given = given_settings(ctx)
-    if resume is not None and ctx.get_parameter_source("serial") is ParameterSource.DEFAULT:
-        serial = trained_serially(resume)
+    if serial is None:  # not given: a resumed run goes on the way it was trained, a new one distributed
+        serial = resume is not None and trained_serially(resume)
     if resume is not None:
         refused = [entry.flag for name, (entry, _) in given.items() if name not in RESUME_MAY_CHANGE]
         if config_file is not None:
@@ -428,7 +428,8 @@ def given_run_dir(given: GivenSettings) -> Path | None:
     return Path(given["run_dir"][1]) if "run_dir" in given else None
 
 
-@app.command(cls=ConfigCommand)
+@app.command()
+@takes_config
 def learner(
     ctx: typer.Context,
     config_file: ConfigFile = None,
@@ -479,7 +480,8 @@ def learner(
             run_learner(config, runtime, folder, resume_state=state)
 
 
-@app.command(cls=ConfigCommand)
+@app.command()
+@takes_config
 def curriculum(
     ctx: typer.Context,
     config_file: ConfigFile = None,
@@ -517,7 +519,8 @@ def curriculum(
             run_curriculum(config, runtime, run_dir, resume=resume)
 
 
-@app.command(cls=ConfigCommand)
+@app.command()
+@takes_config
 def actor(
     ctx: typer.Context,
     n: Annotated[int, typer.Option("--n", min=1, help="Rollout processes to start.")] = 1,
