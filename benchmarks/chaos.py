@@ -26,11 +26,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dcrl.cli import build_config
-from dcrl.launch import LocalRun
+from dcrl.app.cli import build_config
+from dcrl.app.launch import LocalRun
+from dcrl.core.runs import read_metrics
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
-from dcrl.runs import read_metrics
 from dcrl.services.runtime import Inbox, ServiceRuntime
 
 KINDS = ("learner", "curriculum", "actor")

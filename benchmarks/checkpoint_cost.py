@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcrl.checkpoint import load_checkpoint, save_atomically
-from dcrl.config import RunConfig
-from dcrl.runs import LEARNER_CHECKPOINT, RunFolder
+from dcrl.core.checkpoint import load_checkpoint, save_atomically
+from dcrl.core.config import RunConfig
+from dcrl.core.runs import LEARNER_CHECKPOINT, RunFolder
 from dcrl.services.learner.loop import TrainingLoop
 from dcrl.services.learner.segments import segment_folder
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcrl.config import DDPGConfig, Precision
-from dcrl.envs import task_spec
+from dcrl.core.config import DDPGConfig, Precision
+from dcrl.core.envs import task_spec
 from dcrl.services.learner import DDPG
 from dcrl.services.learner.ddpg import TensorBatch
 

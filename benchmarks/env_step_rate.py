@@ -4,7 +4,7 @@
 
 Each env takes the same number of uniformly random actions, resetting when an episode ends (50 steps), so reset
 cost counts: FetchThrowBall's reset takes 10 physics steps of its own (the random walk with the ball held). The
-envs are built by `dcrl.envs.make_env`, i.e. with gymnasium's wrappers, as the actors use them. Reported: steps per
+envs are built by `dcrl.core.envs.make_env`, i.e. with gymnasium's wrappers, as the actors use them. Reported: steps per
 second (wall clock, construction excluded) and the ratio to FetchPush-v4's rate. The envs are measured in turn,
 `--repeats` rounds, and each keeps its best round: on a shared machine that is the least disturbed one.
 """
@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from dcrl.envs import make_env, task_spec
+from dcrl.core.envs import make_env, task_spec
 
 BASELINE_ID = "FetchPush-v4"
 PAPER_TASK_IDS = (

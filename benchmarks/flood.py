@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from dcrl.cli import build_config
-from dcrl.data import Episode
-from dcrl.envs import TASKS
-from dcrl.launch import LocalRun
+from dcrl.app.cli import build_config
+from dcrl.app.launch import LocalRun
+from dcrl.core.data import Episode
+from dcrl.core.envs import TASKS
 from dcrl.protocol import Keys, decode_status, encode_episode
 from dcrl.protocol.session import SessionConfig, open_session
 

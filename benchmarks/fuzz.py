@@ -28,10 +28,10 @@ import msgpack
 import numpy as np
 import zenoh
 
-from dcrl.cli import build_config
-from dcrl.data import CurriculumState, DensityGoals, Episode, NormalizerStats, PolicySnapshot, TestResult
-from dcrl.envs import TASKS
-from dcrl.launch import LocalRun
+from dcrl.app.cli import build_config
+from dcrl.app.launch import LocalRun
+from dcrl.core.data import CurriculumState, DensityGoals, Episode, NormalizerStats, PolicySnapshot, TestResult
+from dcrl.core.envs import TASKS
 from dcrl.protocol import (
     Credits,
     Keys,

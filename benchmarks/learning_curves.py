@@ -16,17 +16,17 @@ import multiprocessing
 import time
 from pathlib import Path
 
-from dcrl.cli import build_config
-from dcrl.config import RunConfig
-from dcrl.plots import load_curves, plot_curves
-from dcrl.runs import RunFolder, read_metrics
+from dcrl.app.cli import build_config
+from dcrl.app.plots import load_curves, plot_curves
+from dcrl.core.config import RunConfig
+from dcrl.core.runs import RunFolder, read_metrics
 
 
 def run_one(config: RunConfig, folder: Path, minutes: float) -> None:
     # One process per run, so the runs share nothing but the CPUs.
     import torch
 
-    from dcrl.serial import SerialTrainer
+    from dcrl.app.serial import SerialTrainer
 
     torch.set_num_threads(1)
     deadline = time.monotonic() + minutes * 60

@@ -15,8 +15,8 @@ import csv
 import time
 from pathlib import Path
 
-from dcrl.cli import build_config
-from dcrl.launch import LocalRun
+from dcrl.app.cli import build_config
+from dcrl.app.launch import LocalRun
 from dcrl.protocol import Keys, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.services.runtime import Inbox, ServiceRuntime

@@ -20,8 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from dcrl.experiment import load_grid
-from dcrl.runs import read_metrics
+from dcrl.app.experiment import load_grid
+from dcrl.core.runs import read_metrics
 
 
 def first_reaching(rows: list[dict[str, float]], target: float) -> dict[str, float] | None:

@@ -15,9 +15,9 @@ import multiprocessing
 import time
 from pathlib import Path
 
-from dcrl.cli import build_config
-from dcrl.config import RunConfig
-from dcrl.launch import LocalRun
+from dcrl.app.cli import build_config
+from dcrl.app.launch import LocalRun
+from dcrl.core.config import RunConfig
 from dcrl.protocol import Keys, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.services.runtime import Inbox, ServiceRuntime
@@ -26,10 +26,10 @@ from dcrl.services.runtime import Inbox, ServiceRuntime
 def raw_actor(config: RunConfig, actor_id: int, seconds: float, results: multiprocessing.Queue) -> None:
     import torch
 
-    from dcrl import seeding
-    from dcrl.agent.policy import Policy
-    from dcrl.agent.rollout import ExplorationNoise, run_episode
-    from dcrl.envs import make_env, make_reward_function
+    from dcrl.core import seeding
+    from dcrl.core.agent.policy import Policy
+    from dcrl.core.agent.rollout import ExplorationNoise, run_episode
+    from dcrl.core.envs import make_env, make_reward_function
     from dcrl.services.learner import Learner
 
     torch.set_num_threads(1)

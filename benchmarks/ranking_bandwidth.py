@@ -18,7 +18,7 @@ box's boundary, and a goal is
 Candidates are uniform on the box scaled 2x about its centre (constant dimensions keep their value), so in two
 spread dimensions 16% of them are interior (6% deep), 20% in the edge band and 64% outside (in three: 6%, 2%, 15%,
 78%). Task (i) is the square [-1, 1]^2, uniform; the tasks (ii) use the desired goals of each task's resets
-(`dcrl.envs.make_env`), and their boxes are the range of the goals drawn. Where the goals do not fill their box
+(`dcrl.core.envs.make_env`), and their boxes are the range of the goals drawn. Where the goals do not fill their box
 evenly (the pick-and-place tasks put half of them on the table, so the box's floor is its densest part and its
 airborne interior is sparse) these bands say less about density than on the square.
 
@@ -39,8 +39,8 @@ import numpy as np
 from sklearn.model_selection import GridSearchCV
 from sklearn.neighbors import KernelDensity
 
-from dcrl.config import BandwidthRule
-from dcrl.envs import make_env, task_spec
+from dcrl.core.config import BandwidthRule
+from dcrl.core.envs import make_env, task_spec
 from dcrl.services.curriculum import GoalDensityModel, rank_by_entropy
 
 TASK_IDS = (

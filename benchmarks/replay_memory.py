@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dcrl.data import Episode
-from dcrl.envs import task_spec
+from dcrl.core.data import Episode
+from dcrl.core.envs import task_spec
 from dcrl.services.learner.replay import EpisodeReplayBuffer
 
 
@@ -39,7 +39,7 @@ def main() -> None:
     parser.add_argument("--fill", type=int, nargs="+", default=[500_000, 1_000_000, 2_000_000])
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
-    import dcrl.envs.paper  # noqa: F401  (registers the paper's tasks)
+    import dcrl.core.envs.paper  # noqa: F401  (registers the paper's tasks)
 
     task = task_spec(args.env)
     lines = [f"$ python {' '.join(sys.argv)}"]

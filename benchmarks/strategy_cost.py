@@ -35,17 +35,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcrl import seeding
-from dcrl.agent.goals import make_goal_selector
-from dcrl.agent.policy import Policy
-from dcrl.agent.rollout import ExplorationNoise, run_episode
-from dcrl.config import RunConfig, Strategy
-from dcrl.envs import make_env, make_reward_function
+from dcrl.core import seeding
+from dcrl.core.agent.goals import make_goal_selector
+from dcrl.core.agent.policy import Policy
+from dcrl.core.agent.rollout import ExplorationNoise, run_episode
+from dcrl.core.config import RunConfig, Strategy
+from dcrl.core.envs import make_env, make_reward_function
+from dcrl.core.trajectories import trajectory_features
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.curriculum.trajectory_density import fit_trajectory_mixture
 from dcrl.services.learner import Learner
 from dcrl.services.learner.priorities import mixture_log_density
-from dcrl.trajectories import trajectory_features
 
 # Table I of the paper: each method's training time relative to HER's.
 PAPER_RATIO = {"her": 1.0, "dcrl": 1.08, "cher": 4.1, "mep": 1.6, "hgg": 1.4, "omega": 2.6}

@@ -18,10 +18,10 @@ import os
 import time
 from pathlib import Path
 
-from dcrl.cli import build_config
-from dcrl.launch import run_local
-from dcrl.runs import RunFolder, read_metrics
-from dcrl.serial import SerialTrainer
+from dcrl.app.cli import build_config
+from dcrl.app.launch import run_local
+from dcrl.app.serial import SerialTrainer
+from dcrl.core.runs import RunFolder, read_metrics
 
 
 def first_reaching(rows: list[dict[str, float]], target: float) -> dict[str, float] | None:

@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from dcrl.runs import read_metrics
+from dcrl.core.runs import read_metrics
 
 DEFAULT_MODES = ("serial:1", "serial:2", "distributed:1:1", "distributed:2:1", "distributed:2:2")
 STEPS_TO_090 = 740_000  # the paper preset's HER and DCRL on FetchPush-v4, seed 0 (docs/results.md)

@@ -19,9 +19,9 @@ import time
 
 import msgpack
 
-from dcrl.cli import build_config
-from dcrl.config import RunConfig
-from dcrl.launch import free_loopback_port
+from dcrl.app.cli import build_config
+from dcrl.app.launch import free_loopback_port
+from dcrl.core.config import RunConfig
 from dcrl.protocol import POLICY_QOS, Keys, declare_publisher, decode_policy, encode_policy
 from dcrl.protocol.session import SessionConfig, open_session
 
@@ -29,7 +29,7 @@ from dcrl.protocol.session import SessionConfig, open_session
 def actor_side(config: RunConfig, port: int, index: int, ready: multiprocessing.Event) -> None:
     import torch
 
-    from dcrl.agent.policy import Policy, weight_templates
+    from dcrl.core.agent.policy import Policy, weight_templates
 
     torch.set_num_threads(1)
     keys = Keys("latency")
@@ -59,7 +59,7 @@ def main() -> None:
 
     import torch
 
-    from dcrl.envs import make_reward_function
+    from dcrl.core.envs import make_reward_function
     from dcrl.services.learner import Learner
 
     torch.set_num_threads(1)

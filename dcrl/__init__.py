@@ -2,11 +2,11 @@
 
 The Python API, each name imported on first use (`import dcrl` loads neither torch nor the simulator):
 
-- `RunConfig`: every setting of a run (dcrl/config.py); `RunConfig.from_preset(name, settings)` builds one from a
+- `RunConfig`: every setting of a run (dcrl/core/config.py); `RunConfig.from_preset(name, settings)` builds one from a
   preset (`preset_names()`, `preset_settings(name, env_id)`) with a partial config.json layout on top.
 - `Strategy`, `Ranking`: the values of `curriculum.strategy` and `curriculum.ranking`.
-- `train(config, serial=True, resume=False, overwrite=False) -> TrainResult`: what `dcrl train` does (dcrl/api.py).
-- `load_policy(run_dir) -> (RunConfig, Policy)`: a run's deterministic policy; `dcrl.play.play` plays it.
+- `train(config, serial=True, resume=False, overwrite=False) -> TrainResult`: what `dcrl train` does (dcrl/app/api.py).
+- `load_policy(run_dir) -> (RunConfig, Policy)`: a run's deterministic policy; `dcrl.app.play.play` plays it.
 - `load_run_config(run_dir)`, `read_metrics(run_dir)`, `EpochMetrics`: a run folder's config and epochs.
 - `ConfigError` (a ValueError): a setting or a run folder refused, with what is allowed; `RunFolderExistsError`, one
   of them; `TrainingError`: a distributed run whose service stopped for good.
@@ -26,36 +26,36 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
-    from dcrl.api import TrainingError as TrainingError
-    from dcrl.api import TrainResult as TrainResult
-    from dcrl.api import train as train
-    from dcrl.config import Ranking as Ranking
-    from dcrl.config import RunConfig as RunConfig
-    from dcrl.config import Strategy as Strategy
-    from dcrl.errors import ConfigError as ConfigError
-    from dcrl.play import load_policy as load_policy
-    from dcrl.presets import preset_names as preset_names
-    from dcrl.presets import preset_settings as preset_settings
-    from dcrl.runs import EpochMetrics as EpochMetrics
-    from dcrl.runs import RunFolderExistsError as RunFolderExistsError
-    from dcrl.runs import load_run_config as load_run_config
-    from dcrl.runs import read_metrics as read_metrics
+    from dcrl.app.api import TrainingError as TrainingError
+    from dcrl.app.api import TrainResult as TrainResult
+    from dcrl.app.api import train as train
+    from dcrl.app.play import load_policy as load_policy
+    from dcrl.core.config import Ranking as Ranking
+    from dcrl.core.config import RunConfig as RunConfig
+    from dcrl.core.config import Strategy as Strategy
+    from dcrl.core.errors import ConfigError as ConfigError
+    from dcrl.core.presets import preset_names as preset_names
+    from dcrl.core.presets import preset_settings as preset_settings
+    from dcrl.core.runs import EpochMetrics as EpochMetrics
+    from dcrl.core.runs import RunFolderExistsError as RunFolderExistsError
+    from dcrl.core.runs import load_run_config as load_run_config
+    from dcrl.core.runs import read_metrics as read_metrics
 
 _LAZY = {
-    "train": "dcrl.api",
-    "TrainResult": "dcrl.api",
-    "TrainingError": "dcrl.api",
-    "RunConfig": "dcrl.config",
-    "Strategy": "dcrl.config",
-    "Ranking": "dcrl.config",
-    "ConfigError": "dcrl.errors",
-    "load_policy": "dcrl.play",  # torch and the simulator
-    "preset_names": "dcrl.presets",
-    "preset_settings": "dcrl.presets",
-    "EpochMetrics": "dcrl.runs",
-    "RunFolderExistsError": "dcrl.runs",
-    "load_run_config": "dcrl.runs",
-    "read_metrics": "dcrl.runs",
+    "train": "dcrl.app.api",
+    "TrainResult": "dcrl.app.api",
+    "TrainingError": "dcrl.app.api",
+    "RunConfig": "dcrl.core.config",
+    "Strategy": "dcrl.core.config",
+    "Ranking": "dcrl.core.config",
+    "ConfigError": "dcrl.core.errors",
+    "load_policy": "dcrl.app.play",  # torch and the simulator
+    "preset_names": "dcrl.core.presets",
+    "preset_settings": "dcrl.core.presets",
+    "EpochMetrics": "dcrl.core.runs",
+    "RunFolderExistsError": "dcrl.core.runs",
+    "load_run_config": "dcrl.core.runs",
+    "read_metrics": "dcrl.core.runs",
 }
 """Each exported name and the module that defines it, imported when the name is first used."""
 

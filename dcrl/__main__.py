@@ -1,5 +1,5 @@
 """`python -m dcrl` is the `dcrl` command."""
 
-from dcrl.cli import main
+from dcrl.app.cli import main
 
 main()

@@ -16,7 +16,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from dcrl.data import (
+from dcrl.core.data import (
     CurriculumPayload,
     CurriculumState,
     DensityGoals,
@@ -28,7 +28,7 @@ from dcrl.data import (
     TestResult,
     TrajectoryDensity,
 )
-from dcrl.envs.tasks import TaskSpec
+from dcrl.core.envs.tasks import TaskSpec
 
 from .messages import (
     DEFAULT_LIMITS,

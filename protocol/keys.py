@@ -25,7 +25,7 @@ import enum
 import re
 from dataclasses import dataclass
 
-from dcrl.errors import ConfigError
+from dcrl.core.errors import ConfigError
 
 from .messages import InvalidKeyError
 

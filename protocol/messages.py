@@ -1,8 +1,8 @@
 """What travels on the wire besides the shared domain types: schema version, message kinds, limits and errors.
 
-The domain types (`Episode`, `PolicySnapshot`, `CurriculumState`, `TestResult`) live in `dcrl.data` because the serial
-trainer uses them without any wire; the messages that exist only between services (`Status`, `Metrics`, `Stop`) live
-here. `protocol/codec.py` turns all of them into msgpack bytes and back; `protocol/README.md` is the full contract.
+The domain types (`Episode`, `PolicySnapshot`, `CurriculumState`, `TestResult`) live in `dcrl.core.data` because the
+serial trainer uses them without any wire; the messages that exist only between services (`Status`, `Metrics`, `Stop`)
+live here. `protocol/codec.py` turns all of them into msgpack bytes and back; `protocol/README.md` is the full contract.
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from dcrl.errors import ConfigError
+from dcrl.core.errors import ConfigError
 
 SessionMode = Literal["peer", "client", "router"]
 MODES: tuple[SessionMode, ...] = ("peer", "client", "router")

@@ -25,8 +25,8 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from dcrl.config import RunConfig
-from dcrl.launch import free_loopback_port
+from dcrl.app.launch import free_loopback_port
+from dcrl.core.config import RunConfig
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig, open_session
 from dcrl.services.runtime import PARENT_PID_VARIABLE

@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 import dcrl
-from dcrl.api import LOG_FORMAT, TrainResult, checked_resume_config, record_logs
-from dcrl.cli import app
-from dcrl.config import CurriculumConfig
+from dcrl.app.api import LOG_FORMAT, TrainResult, checked_resume_config, record_logs
+from dcrl.app.cli import app
+from dcrl.core.config import CurriculumConfig
 
 from .harness import ProcessOwner
 
@@ -26,7 +26,7 @@ USAGE_MARKER = "<!-- python api example: tests/test_api.py runs it -->"
 
 EXAMPLE = """\
 import dcrl
-from dcrl.play import play
+from dcrl.app.play import play
 
 config = dcrl.RunConfig.from_preset(
     "single-worker",
@@ -109,8 +109,8 @@ def test_a_serial_run_logs_every_dcrl_logger_at_info_into_one_file(finished_run)
     _, result = finished_run
     assert [path.name for path in (result.run_dir / "logs").iterdir()] == ["serial.log"]
     log = (result.run_dir / "logs" / "serial.log").read_text()
-    assert "INFO dcrl.api" in log and "serial run of FetchReach-v4" in log
-    assert log.count("INFO dcrl.serial") == 3  # each epoch, then the end
+    assert "INFO dcrl.app.api" in log and "serial run of FetchReach-v4" in log
+    assert log.count("INFO dcrl.app.serial") == 3  # each epoch, then the end
     assert "epoch at 300 env steps: test success" in log and "finished at 600 env steps: total_env_steps" in log
     assert all(re.match(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} [A-Z]+ dcrl[.\w]*\[\d+\]: ", line) for line in
                log.splitlines())  # fmt: skip
@@ -188,7 +188,7 @@ def test_a_distributed_run_through_the_api_writes_an_info_log_per_service(tmp_pa
     assert "INFO dcrl.learner" in logs["learner.log"] and "epoch at 1000 env steps" in logs["learner.log"]
     assert "INFO dcrl.curriculum" in logs["curriculum.log"] and "test success" in logs["curriculum.log"]
     assert "INFO dcrl[" in logs["actors.log"] and "actor/0 stopping" in logs["actors.log"]
-    assert "INFO dcrl.launch" in logs["launcher.log"] and "exit code 0" in logs["launcher.log"]
+    assert "INFO dcrl.app.launch" in logs["launcher.log"] and "exit code 0" in logs["launcher.log"]
 
 
 def test_record_logs_takes_info_into_its_file_for_the_block_only(tmp_path):
@@ -209,7 +209,7 @@ def test_record_logs_takes_info_into_its_file_for_the_block_only(tmp_path):
 def test_record_logs_keeps_warnings_on_stderr_where_nothing_else_handles_them(tmp_path):
     script = (
         "import logging, pathlib, sys\n"
-        "from dcrl.api import record_logs\n"
+        "from dcrl.app.api import record_logs\n"
         f"with record_logs(pathlib.Path({str(tmp_path / 'x.log')!r})):\n"
         "    logging.getLogger('dcrl.x').info('to the file only')\n"
         "    logging.getLogger('dcrl.x').warning('to both')\n"
@@ -232,8 +232,8 @@ def test_import_dcrl_stays_light_and_exports_a_documented_api():
         "undocumented = [name for name in ('train', 'TrainResult', 'TrainingError', 'load_policy', 'RunConfig',\n"
         "    'Strategy', 'preset_settings', 'load_run_config', 'read_metrics')\n"
         "    if not (inspect.getdoc(getattr(dcrl, name)) or '').strip()]\n"
-        "import dcrl.api, dcrl.config, dcrl.play\n"
-        "same = dcrl.train is dcrl.api.train and dcrl.RunConfig is dcrl.config.RunConfig\n"
+        "import dcrl.app.api, dcrl.core.config, dcrl.app.play\n"
+        "same = dcrl.train is dcrl.app.api.train and dcrl.RunConfig is dcrl.core.config.RunConfig\n"
         "print(light, missing, undocumented, same, len(names))\n"
     )
     with ProcessOwner() as owner:

@@ -10,8 +10,9 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from dcrl.cli import SETTINGS, app, build_config
-from dcrl.config import (
+from dcrl.app.cli import SETTINGS, app, build_config
+from dcrl.app.launch import free_loopback_port
+from dcrl.core.config import (
     ActorConfig,
     CurriculumConfig,
     DDPGConfig,
@@ -21,8 +22,7 @@ from dcrl.config import (
     settings_reference_table,
     shown_defaults,
 )
-from dcrl.errors import ConfigError
-from dcrl.launch import free_loopback_port
+from dcrl.core.errors import ConfigError
 
 
 def with_curriculum(**changes) -> RunConfig:
@@ -268,10 +268,10 @@ def test_help_shows_each_setting_with_its_default(name):
 
 def test_the_documented_table_of_settings_is_the_declarations():
     doc = (Path(__file__).parents[1] / "docs" / "settings.md").read_text()
-    begin, end = "<!-- settings table: python -m dcrl.config -->\n", "<!-- end of settings table -->"
+    begin, end = "<!-- settings table: python -m dcrl.core.config -->\n", "<!-- end of settings table -->"
     assert begin in doc and end in doc
     table = doc.split(begin, 1)[1].split(end, 1)[0]
-    stale = "docs/settings.md's settings table is stale: paste `python -m dcrl.config` there"
+    stale = "docs/settings.md's settings table is stale: paste `python -m dcrl.core.config` there"
     assert table == settings_reference_table(), stale
 
 

@@ -10,10 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from dcrl.config import BandwidthRule, CurriculumConfig, Ranking, RunConfig, Strategy
-from dcrl.data import Episode
-from dcrl.envs import task_spec
-from dcrl.errors import ConfigError
+from dcrl.core.config import BandwidthRule, CurriculumConfig, Ranking, RunConfig, Strategy
+from dcrl.core.data import Episode
+from dcrl.core.envs import task_spec
+from dcrl.core.errors import ConfigError
 from dcrl.services.curriculum import (
     DensityCurriculum,
     GoalBuffer,
@@ -501,7 +501,7 @@ def test_make_goal_strategy_follows_the_config():
 
 
 def test_a_curriculum_restored_from_its_state_dict_continues_exactly(tmp_path):
-    from dcrl.checkpoint import load_checkpoint, save_atomically
+    from dcrl.core.checkpoint import load_checkpoint, save_atomically
 
     original = curriculum(episodes=23)  # mid refit interval: episodes_since_fit = 3
     original.observe_test_success(0.25, 40)

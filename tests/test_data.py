@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcrl.data import Episode, NormalizerStats
+from dcrl.core.data import Episode, NormalizerStats
 
 
 def episode(steps: int = 2, observation_dim: int = 4, goal_dim: int = 3, action_dim: int = 2, **arrays) -> Episode:

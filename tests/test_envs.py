@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dcrl.envs import make_env, make_reward_function, task_spec
+from dcrl.core.envs import make_env, make_reward_function, task_spec
 
 GYMNASIUM_ROBOTICS_TASKS = ["FetchReach-v4", "FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4"]
 

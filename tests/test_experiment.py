@@ -20,14 +20,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import dcrl.runs
-from dcrl.api import RESUME_MAY_DIFFER, checked_resume_config
-from dcrl.cli import app
-from dcrl.config import Ranking, RunConfig
-from dcrl.errors import ConfigError
-from dcrl.experiment.attempt import Skipped, Ticket, _ignore_time_limit_warning, begin_attempt
-from dcrl.experiment.figures import WallTime, wall_time_table, wall_times
-from dcrl.experiment.folders import (
+import dcrl.core.runs
+from dcrl.app.api import RESUME_MAY_DIFFER, checked_resume_config
+from dcrl.app.cli import app
+from dcrl.app.experiment.attempt import Skipped, Ticket, _ignore_time_limit_warning, begin_attempt
+from dcrl.app.experiment.figures import WallTime, wall_time_table, wall_times
+from dcrl.app.experiment.folders import (
     GRID_MAY_DIFFER,
     Action,
     Executor,
@@ -39,12 +37,14 @@ from dcrl.experiment.folders import (
     read_progress,
     train_command,
 )
-from dcrl.experiment.grid import figure_runs, load_grid, run_folder_name
-from dcrl.experiment.state import RunLock, StateFile, StateRecord, lock_path
-from dcrl.experiment.status import RunState, run_state
-from dcrl.goal_scatter import GoalView, save_goal_view
-from dcrl.plots import labelled_curves, make_run
-from dcrl.runs import METRIC_COLUMNS, SettingDifference, config_differences, lock_holder, read_metrics
+from dcrl.app.experiment.grid import figure_runs, load_grid, run_folder_name
+from dcrl.app.experiment.state import RunLock, StateFile, StateRecord, lock_path
+from dcrl.app.experiment.status import RunState, run_state
+from dcrl.app.plots import labelled_curves, make_run
+from dcrl.core.config import Ranking, RunConfig
+from dcrl.core.errors import ConfigError
+from dcrl.core.goal_scatter import GoalView, save_goal_view
+from dcrl.core.runs import METRIC_COLUMNS, SettingDifference, config_differences, lock_holder, read_metrics
 
 from .harness import ProcessOwner, alive, wait_until
 
@@ -342,13 +342,13 @@ def test_a_folders_config_is_compared_setting_by_setting_and_allowed_settings_ma
 
 def test_dcrl_experiment_and_a_resume_compare_through_the_one_function_each_with_its_own_rule(tmp_path, monkeypatch):
     calls = []
-    compare = dcrl.runs.config_differences
+    compare = dcrl.core.runs.config_differences
 
     def spy(saved: RunConfig, wanted: RunConfig, may_differ: tuple[str, ...]) -> list[SettingDifference]:
         calls.append(may_differ)
         return compare(saved, wanted, may_differ)
 
-    monkeypatch.setattr(dcrl.runs, "config_differences", spy)
+    monkeypatch.setattr(dcrl.core.runs, "config_differences", spy)
     other = dataclasses.replace(CONFIG, ddpg=dataclasses.replace(CONFIG.ddpg, batch_size=64))
     folder = write_folder(tmp_path / "run", other, [100], checkpoint="resume.pt")
     with pytest.raises(ConfigError, match=r"\(ddpg.batch_size = 64 there, 256 in the grid\)"):
@@ -933,7 +933,7 @@ def test_slurm_submits_every_unfinished_run_as_one_array_and_records_the_job_ids
 
     import submitit
 
-    from dcrl.experiment.attempt import RunJob
+    from dcrl.app.experiment.attempt import RunJob
 
     created, parameters, arrays = [], {}, []
 
@@ -972,7 +972,7 @@ def test_slurm_submits_every_unfinished_run_as_one_array_and_records_the_job_ids
     rows = status_rows(invoke("status", hand_made).output)
     assert rows["FetchReach-v4-her-s4"][1] == "pending" and "job 100_3" in " ".join(rows["FetchReach-v4-her-s4"])
     # Submitted again while those jobs wait: nothing is submitted twice.
-    monkeypatch.setattr("dcrl.experiment.queue._slurm_job_waiting", lambda grid, job_id: True)
+    monkeypatch.setattr("dcrl.app.experiment.queue._slurm_job_waiting", lambda grid, job_id: True)
     again = invoke("run", hand_made, "--executor", "slurm")
     assert again.exit_code == 0 and len(arrays) == 1
     assert "skip    FetchReach-v4-her-s4: already submitted as job 100_3" in again.output
@@ -983,7 +983,7 @@ def test_slurm_jobs_without_accounting_are_followed_through_squeue(tmp_path, mon
     `--wait` ends once squeue lists none of the jobs without a result (one cancelled before it ran, say)."""
     import submitit
 
-    from dcrl.experiment import queue
+    from dcrl.app.experiment import queue
 
     listed: set[str] | None = {"7_1"}
     monkeypatch.setattr(queue, "_slurm_queued", lambda job_ids: None if listed is None else listed & set(job_ids))
@@ -1012,7 +1012,7 @@ def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued
     train` here, which exits 130 on it), is recorded interrupted, and the requeued job is the same ticket's."""
     import threading
 
-    from dcrl.experiment.attempt import RunJob
+    from dcrl.app.experiment.attempt import RunJob
 
     script = (
         "import signal, sys, time\n"
@@ -1021,7 +1021,7 @@ def test_a_job_at_its_time_limit_stops_its_run_with_a_checkpoint_and_is_requeued
         "time.sleep(60)\n"
     )
     stand_in = [sys.executable, "-c", script]
-    monkeypatch.setattr("dcrl.experiment.attempt.train_command", lambda *args: stand_in)
+    monkeypatch.setattr("dcrl.app.experiment.attempt.train_command", lambda *args: stand_in)
     grid = load_grid(hand_made)
     run = grid.runs[4]
     ticket = Ticket.of(grid, run, Executor.SLURM)
@@ -1097,7 +1097,7 @@ def test_sigterm_to_the_queue_stops_its_run_once_with_a_checkpoint_and_the_same_
     grid = load_grid(grid_file)
     (run,) = grid.runs
     lock = lock_path(grid.out, run.name)
-    checkpoint = run.folder / "checkpoints" / dcrl.runs.SERIAL_CHECKPOINT
+    checkpoint = run.folder / "checkpoints" / dcrl.core.runs.SERIAL_CHECKPOINT
     command = [sys.executable, "-m", "dcrl", "experiment", "run", str(grid_file)]
     first_log = tmp_path / "first.log"
     owner = ProcessOwner()
@@ -1173,8 +1173,8 @@ def test_a_distributed_grid_runs_the_embedded_dcrl_train_and_skips_the_finished_
         run_log = grid.log_of(run).read_text()
         assert "--serial" not in run_log.splitlines()[0] and "serial run of" not in run_log
         assert f"run {run.name}: FetchReach-v4 (her), seed 0, 2 actors, loopback port " in run_log, run_log
-        assert (run.folder / "checkpoints" / dcrl.runs.LEARNER_CHECKPOINT).is_file()
-        assert not (run.folder / "checkpoints" / dcrl.runs.SERIAL_CHECKPOINT).exists()
+        assert (run.folder / "checkpoints" / dcrl.core.runs.LEARNER_CHECKPOINT).is_file()
+        assert not (run.folder / "checkpoints" / dcrl.core.runs.SERIAL_CHECKPOINT).exists()
         assert [int(row["env_steps"]) for row in read_metrics(run.folder)] == [200, 400]
         assert (run.folder / "logs" / "learner.log").is_file()  # the services' own logs: it ran distributed
         record = StateFile(grid.state_file).read()[run.name]
@@ -1217,7 +1217,7 @@ def test_the_shipped_grids_are_found():
 def test_a_run_trained_outside_the_grid_shows_as_running_and_the_queue_leaves_it_alone(tmp_path):
     """A `dcrl train --resume` started by hand holds its folder's run.lock: `status` says it runs (outside this
     grid) rather than "interrupted", and the queue skips it rather than start a second writer of the folder."""
-    from dcrl.runs import holding_run_folder
+    from dcrl.core.runs import holding_run_folder
 
     grid_file = one_run_grid(tmp_path, budget=200)
     grid = load_grid(grid_file)

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from dcrl.data import Episode, NormalizerStats, PolicySnapshot
+from dcrl.core.data import Episode, NormalizerStats, PolicySnapshot
+from dcrl.core.runs import EpochTally
 from dcrl.protocol import Credits
-from dcrl.runs import EpochTally
 from dcrl.services.actor.service import CreditWindow
 from dcrl.services.learner.ledger import EpisodeLedger
 from dcrl.services.runtime import KeyedInbox, Received

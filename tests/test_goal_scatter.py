@@ -16,12 +16,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcrl import data
-from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig, Strategy
-from dcrl.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks
-from dcrl.envs import make_env
-from dcrl.envs.geometry import SceneGeometry, bounding_rectangle, box_extent, scene_geometry
-from dcrl.goal_scatter import (
+from dcrl.app.serial import SerialTrainer
+from dcrl.core import data
+from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig, Strategy
+from dcrl.core.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks
+from dcrl.core.envs import make_env
+from dcrl.core.envs.geometry import SceneGeometry, bounding_rectangle, box_extent, scene_geometry
+from dcrl.core.goal_scatter import (
     GOAL_VIEW_TAG,
     GoalRecorder,
     GoalView,
@@ -35,8 +36,7 @@ from dcrl.goal_scatter import (
     render_goal_view,
     save_goal_view,
 )
-from dcrl.runs import RunFolder, UpdateWindow, UpdateWindowTally, read_metrics
-from dcrl.serial import SerialTrainer
+from dcrl.core.runs import RunFolder, UpdateWindow, UpdateWindowTally, read_metrics
 from dcrl.services.curriculum.service import CurriculumService
 from dcrl.services.runtime import LatestSlot, Rejections
 
@@ -556,7 +556,7 @@ def test_the_curriculum_service_writes_a_view_on_each_test_result_and_resumes_it
 def test_a_curriculum_service_without_a_run_folder_records_and_writes_nothing(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     # Nothing to record views for: no time spent on them either (the first would build an env to read the scene).
-    monkeypatch.setattr("dcrl.goal_scatter.scene_geometry", lambda env_id: pytest.fail("read the scene"))
+    monkeypatch.setattr("dcrl.core.goal_scatter.scene_geometry", lambda env_id: pytest.fail("read the scene"))
     curriculum = service(None, RunConfig(env_id="FetchReach-v4"))
     curriculum.take_episode(reach_episode(np.random.default_rng(1)))
     curriculum.take_test_result(data.TestResult(env_steps=50, success_rate=0.0, episodes=1, policy_version=1))

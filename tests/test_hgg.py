@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcrl.checkpoint import load_checkpoint, save_atomically
-from dcrl.data import Episode
+from dcrl.core.checkpoint import load_checkpoint, save_atomically
+from dcrl.core.data import Episode
 from dcrl.services.curriculum import hgg
 from dcrl.services.curriculum.hgg import (
     TrajectoryPool,

@@ -9,7 +9,7 @@ import sys
 import typer
 from typer.testing import CliRunner
 
-from dcrl.cli import app
+from dcrl.app.cli import app
 
 from .harness import alive, descendants, wait_until
 
@@ -85,8 +85,8 @@ def test_every_service_command_says_what_it_does():
 
 
 def test_a_distributed_run_resumes_with_its_versions_and_counters_continuing(processes, tmp_path):
-    from dcrl.checkpoint import load_checkpoint
-    from dcrl.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, read_metrics
+    from dcrl.core.checkpoint import load_checkpoint
+    from dcrl.core.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, read_metrics
 
     def dcrl_train(*args: str) -> subprocess.CompletedProcess:
         return processes.run([sys.executable, "-m", "dcrl", "train", *args], timeout=600)

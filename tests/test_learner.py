@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from dcrl.agent import Policy, RunningNormalizer
-from dcrl.agent.policy import weight_templates
-from dcrl.config import CherConfig, CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
-from dcrl.data import Episode
-from dcrl.envs import make_reward_function, task_spec
+from dcrl.core.agent import Policy, RunningNormalizer
+from dcrl.core.agent.policy import weight_templates
+from dcrl.core.config import CherConfig, CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.core.data import Episode
+from dcrl.core.envs import make_reward_function, task_spec
 from dcrl.protocol import InvalidArrayError, decode_policy, encode_policy
 from dcrl.services.learner import (
     DDPG,

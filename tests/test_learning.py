@@ -21,10 +21,10 @@ import os
 import numpy as np
 import pytest
 
-from dcrl.cli import build_config
-from dcrl.launch import run_local
-from dcrl.runs import read_metrics
-from dcrl.serial import SerialTrainer
+from dcrl.app.cli import build_config
+from dcrl.app.launch import run_local
+from dcrl.app.serial import SerialTrainer
+from dcrl.core.runs import read_metrics
 
 from .harness import ProcessOwner
 

@@ -10,7 +10,7 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 from sklearn.neighbors import KernelDensity
 
-from dcrl.agent.mega import choose_mega_goal, choose_omega_goal
+from dcrl.core.agent.mega import choose_mega_goal, choose_omega_goal
 from dcrl.services.curriculum.achieved_density import (
     CutoffController,
     ZScoredKernelDensity,

@@ -12,10 +12,10 @@ from scipy.stats import rankdata
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import BayesianGaussianMixture
 
+from dcrl.core.trajectories import GaussianMixtureParameters, trajectory_features
 from dcrl.services.curriculum.trajectory_density import TrajectoryBuffer, fit_trajectory_mixture, mixture_parameters
 from dcrl.services.learner.priorities import EpisodePriorities, mixture_log_density, rank_priorities
 from dcrl.services.learner.sampling import draw_indices
-from dcrl.trajectories import GaussianMixtureParameters, trajectory_features
 
 
 def reference_priorities(log_density: np.ndarray, temperature: float) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The paper's four new tasks (dcrl.envs.paper) against their specification in docs/tasks.md.
+"""The paper's four new tasks (dcrl.core.envs.paper) against their specification in docs/tasks.md.
 
 The numbers below are docs/tasks.md's, written out again on purpose: the tests check the envs against the spec, not
 against the constants the envs were built from.
@@ -21,9 +21,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from PIL import Image
 
-import dcrl.envs
-import dcrl.envs.paper as paper
-from dcrl.envs.render import image_name, write_png
+import dcrl.core.envs
+import dcrl.core.envs.paper as paper
+from dcrl.core.envs.render import image_name, write_png
 
 from .harness import ProcessOwner
 
@@ -73,8 +73,8 @@ def footprint_overlaps(obstacles: tuple[paper.Box, ...], centers: np.ndarray, ha
 
 @pytest.mark.parametrize("env_id", PAPER_TASK_IDS)
 def test_task_spec_matches_the_env(env_id: str) -> None:
-    spec = dcrl.envs.task_spec(env_id)
-    env = dcrl.envs.make_env(env_id)
+    spec = dcrl.core.envs.task_spec(env_id)
+    env = dcrl.core.envs.make_env(env_id)
     assert spec.env_id == env_id
     assert spec.observation_dim == env.observation_space["observation"].shape[0] == 25
     assert spec.goal_dim == env.observation_space["desired_goal"].shape[0] == 3
@@ -97,11 +97,11 @@ def run_fresh(processes: ProcessOwner, script: str) -> str:
 
 
 def test_gymnasium_module_syntax_needs_nothing_imported_first(processes: ProcessOwner) -> None:
-    # gymnasium's "module:id" syntax imports dcrl.envs.paper, which registers every id: any gymnasium client works.
+    # gymnasium's "module:id" syntax imports dcrl.core.envs.paper, which registers every id: any gymnasium client works.
     script = (
         "import gymnasium\n"
         "for name in ('FetchPushObstacle', 'FetchPnPInAir', 'FetchPnPObstacle', 'FetchThrowBall'):\n"
-        "    env = gymnasium.make(f'dcrl.envs.paper:dcrl/{name}-v0')\n"
+        "    env = gymnasium.make(f'dcrl.core.envs.paper:dcrl/{name}-v0')\n"
         "    observation, _ = env.reset(seed=0)\n"
         "    assert observation['observation'].shape == (25,)\n"
         "    assert env.spec.max_episode_steps == 50\n"
@@ -111,13 +111,14 @@ def test_gymnasium_module_syntax_needs_nothing_imported_first(processes: Process
 
 
 def test_the_factory_finds_the_ids_without_importing_paper_itself(processes: ProcessOwner) -> None:
-    # The specs are plain data in dcrl.envs.tasks; make_env imports dcrl.envs.paper, which registers every dcrl/ id.
+    # The specs are plain data in dcrl.core.envs.tasks; make_env imports dcrl.core.envs.paper, which registers every
+    # dcrl/ id.
     script = (
         "import gymnasium\n"
-        "import dcrl.envs\n"
+        "import dcrl.core.envs\n"
         f"for env_id in {PAPER_TASK_IDS!r}:\n"
-        "    assert dcrl.envs.task_spec(env_id).env_id == env_id\n"
-        "    dcrl.envs.make_env(env_id).close()\n"
+        "    assert dcrl.core.envs.task_spec(env_id).env_id == env_id\n"
+        "    dcrl.core.envs.make_env(env_id).close()\n"
         "    gymnasium.make(env_id).close()\n"
         "print('ok')\n"
     )
@@ -125,7 +126,7 @@ def test_the_factory_finds_the_ids_without_importing_paper_itself(processes: Pro
 
 
 def test_every_paper_task_has_a_spec_and_an_env_class() -> None:
-    paper_specs = {env_id for env_id, spec in dcrl.envs.TASKS.items() if spec.source == "dcrl (paper Section V.A)"}
+    paper_specs = {env_id for env_id, spec in dcrl.core.envs.TASKS.items() if spec.source == "dcrl (paper Section V.A)"}
     assert paper_specs == set(paper.ENV_CLASSES) == set(PAPER_TASK_IDS)
 
 
@@ -134,7 +135,7 @@ def test_reimport_does_not_register_again() -> None:
         warnings.simplefilter("error")  # gymnasium warns when an id is registered over
         importlib.reload(paper)
     for env_id in PAPER_TASK_IDS:
-        assert gym.spec(env_id).entry_point == f"dcrl.envs.paper:{type(make(env_id)).__name__}"
+        assert gym.spec(env_id).entry_point == f"dcrl.core.envs.paper:{type(make(env_id)).__name__}"
 
 
 @pytest.mark.parametrize("env_id", PAPER_TASK_IDS)
@@ -420,7 +421,17 @@ def test_write_png_round_trips(tmp_path: Path) -> None:
 def test_render_writes_a_picture_of_each_task(processes: ProcessOwner, tmp_path: Path) -> None:
     # A subprocess: MUJOCO_GL must be chosen before this process's first renderer, which may already exist.
     environment = {**os.environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"}
-    command = [sys.executable, "-m", "dcrl.envs.render", "--out", str(tmp_path), "--width", "160", "--height", "120"]
+    command = [
+        sys.executable,
+        "-m",
+        "dcrl.core.envs.render",
+        "--out",
+        str(tmp_path),
+        "--width",
+        "160",
+        "--height",
+        "120",
+    ]
     result = processes.run(command, timeout=600, env=environment)
     assert result.returncode == 0, result.stderr
     for env_id in PAPER_TASK_IDS:

@@ -16,14 +16,9 @@ import torch
 from typer.testing import CliRunner
 
 import dcrl
-import dcrl.play
-from dcrl.agent.policy import Policy
-from dcrl.checkpoint import load_checkpoint, save_atomically, snapshot_from_state
-from dcrl.cli import app
-from dcrl.config import RunConfig
-from dcrl.data import Episode
-from dcrl.envs import make_env
-from dcrl.play import (
+import dcrl.app.play
+from dcrl.app.cli import app
+from dcrl.app.play import (
     GL_BACKENDS,
     PlayError,
     RecordedVideo,
@@ -34,7 +29,12 @@ from dcrl.play import (
     newest_checkpoint,
     play,
 )
-from dcrl.runs import load_run_config, read_metrics
+from dcrl.core.agent.policy import Policy
+from dcrl.core.checkpoint import load_checkpoint, save_atomically, snapshot_from_state
+from dcrl.core.config import RunConfig
+from dcrl.core.data import Episode
+from dcrl.core.envs import make_env
+from dcrl.core.runs import load_run_config, read_metrics
 from dcrl.services.learner.loop import TrainingLoop
 
 from .harness import ProcessOwner
@@ -214,14 +214,14 @@ def test_load_policy_is_exported_lazily(processes: ProcessOwner) -> None:
         "import sys\n"
         "import dcrl\n"
         "light = not any(name in sys.modules for name in ('torch', 'gymnasium', 'mujoco'))\n"
-        "import dcrl.play\n"
-        "import dcrl.cli\n"
+        "import dcrl.app.play\n"
+        "import dcrl.app.cli\n"
         "no_simulator = not any(name in sys.modules for name in ('mujoco', 'gymnasium_robotics', 'OpenGL'))\n"
-        "print(light, dcrl.load_policy is dcrl.play.load_policy, no_simulator)\n"
+        "print(light, dcrl.load_policy is dcrl.app.play.load_policy, no_simulator)\n"
     )
     result = processes.run([sys.executable, "-c", script], timeout=120)
     assert result.returncode == 0, result.stderr
-    # No simulator either: play_command chooses MUJOCO_GL after importing dcrl.play, before mujoco reads it.
+    # No simulator either: play_command chooses MUJOCO_GL after importing dcrl.app.play, before mujoco reads it.
     assert result.stdout.split() == ["True", "True", "True"]
 
 
@@ -269,8 +269,8 @@ def test_a_backend_whose_library_does_not_load_is_refused_without_starting_an_in
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     started: list[object] = []
-    monkeypatch.setattr(dcrl.play, "library_loads", lambda name: False)
-    monkeypatch.setattr(dcrl.play.subprocess, "run", lambda *args, **kwargs: started.append(args))
+    monkeypatch.setattr(dcrl.app.play, "library_loads", lambda name: False)
+    monkeypatch.setattr(dcrl.app.play.subprocess, "run", lambda *args, **kwargs: started.append(args))
     assert not gl_backend_works("egl") and not gl_backend_works("osmesa")
     assert started == []
 
@@ -298,7 +298,7 @@ def test_no_backend_gives_exit_code_2_and_one_line_naming_what_to_install(
     run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.delenv("MUJOCO_GL", raising=False)
-    monkeypatch.setattr(dcrl.play, "gl_backend_works", lambda backend: False)
+    monkeypatch.setattr(dcrl.app.play, "gl_backend_works", lambda backend: False)
     output = one_error_line(["play", str(run), "--episodes", "1", "--video", str(tmp_path / "out.mp4")])
     assert "neither EGL nor OSMesa works here" in output and "libegl1" in output and "libosmesa6" in output
     monkeypatch.setenv("MUJOCO_GL", "egl")

@@ -14,9 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from dcrl.cli import app
-from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig, Strategy
-from dcrl.plots import (
+from dcrl.app.cli import app
+from dcrl.app.plots import (
     Curve,
     EmptyRunError,
     curve_labels,
@@ -31,7 +30,8 @@ from dcrl.plots import (
     panels,
     read_run,
 )
-from dcrl.runs import METRIC_COLUMNS
+from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig, Strategy
+from dcrl.core.runs import METRIC_COLUMNS
 
 HER = RunConfig(curriculum=CurriculumConfig(strategy=Strategy.HER))
 ALPHA = RunConfig(curriculum=CurriculumConfig(alpha=0.3))
@@ -46,7 +46,7 @@ def run_of(name, config, successes, every=1000):
 
 
 def write_run(folder, config, successes, every=1000):
-    """A run folder written by hand: config.json as a run writes it, metrics.csv with the columns of dcrl/runs.py."""
+    """A run folder written by hand: config.json as a run writes it, metrics.csv with the columns of core/runs.py."""
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     with (folder / "metrics.csv").open("w", newline="") as handle:
@@ -389,7 +389,7 @@ def test_read_run_tells_empty_runs_from_broken_ones(tmp_path):
 
 
 def test_epochs_are_those_of_the_runs_preset_and_mixed_epochs_are_refused(tmp_path, saved_figures):
-    from dcrl.plots import preset_epoch_env_steps
+    from dcrl.app.plots import preset_epoch_env_steps
 
     paper = RunConfig.from_preset("paper", {"schedule": {"eval_every_env_steps": 20_000}})  # tested 4x an epoch
     write_run(tmp_path / "paper-s0", paper, [0.1], every=20_000)
@@ -407,7 +407,7 @@ def test_epochs_are_those_of_the_runs_preset_and_mixed_epochs_are_refused(tmp_pa
 
 
 def test_env_step_ticks_are_short_counts():
-    from dcrl.plots import short_count
+    from dcrl.app.plots import short_count
 
     assert [short_count(v) for v in (0, 500, 20_000, 400_000, 1_000_000, 1_500_000)] == [
         "0", "500", "20k", "400k", "1M", "1.5M"

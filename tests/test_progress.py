@@ -16,10 +16,9 @@ from rich.color import Color
 from rich.text import Text
 from typer.testing import CliRunner
 
-from dcrl.cli import app
-from dcrl.config import RunConfig, shown_defaults
-from dcrl.launch import Progress
-from dcrl.progress import (
+from dcrl.app.cli import app
+from dcrl.app.launch import Progress
+from dcrl.app.progress import (
     DISTRIBUTED_COLUMNS,
     SERIAL_COLUMNS,
     Column,
@@ -39,9 +38,10 @@ from dcrl.progress import (
     table_of,
     waiting_text,
 )
+from dcrl.core.config import RunConfig, shown_defaults
+from dcrl.core.runs import EpochMetrics, read_metrics
+from dcrl.core.settings import declared_settings
 from dcrl.protocol import Status
-from dcrl.runs import EpochMetrics, read_metrics
-from dcrl.settings import declared_settings
 
 from .harness import wait_until
 
@@ -587,7 +587,7 @@ def test_dcrl_train_serial_shows_a_row_after_each_round_between_its_epoch_rows(t
 
 
 def test_sigint_stops_a_serial_run_with_a_checkpoint_and_exit_code_130(processes, tmp_path):
-    from dcrl.checkpoint import load_checkpoint
+    from dcrl.core.checkpoint import load_checkpoint
 
     run, log = tmp_path / "run", tmp_path / "train.log"
     process = processes.start(
@@ -609,7 +609,7 @@ def test_sigint_stops_a_serial_run_with_a_checkpoint_and_exit_code_130(processes
     state, rows = load_checkpoint(run / "checkpoints" / "resume.pt"), read_metrics(run)
     assert 1_000_000 > state["env_steps"] >= rows[-1]["env_steps"] >= 200  # saved at the round it stopped after
     serial_log = (run / "logs" / "serial.log").read_text()
-    assert "INFO dcrl.serial" in serial_log and "stopped early at" in serial_log and "SIGINT" in serial_log
+    assert "INFO dcrl.app.serial" in serial_log and "stopped early at" in serial_log and "SIGINT" in serial_log
 
 
 # --- dcrl train --help ------------------------------------------------------------------------------------------------

@@ -23,11 +23,11 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from dcrl import data
-from dcrl.data import CurriculumState, Episode, NormalizerStats, PolicySnapshot
-from dcrl.envs import TASKS, TaskSpec
-from dcrl.errors import ConfigError
-from dcrl.launch import free_loopback_port
+from dcrl.app.launch import free_loopback_port
+from dcrl.core import data
+from dcrl.core.data import CurriculumState, Episode, NormalizerStats, PolicySnapshot
+from dcrl.core.envs import TASKS, TaskSpec
+from dcrl.core.errors import ConfigError
 from dcrl.protocol import (
     EPISODE_QOS,
     SCHEMA_VERSION,
@@ -77,7 +77,7 @@ from dcrl.protocol import (
 )
 from dcrl.protocol.codec import NAME_PATTERN, VALUE_NAME_PATTERN
 
-from .harness import wait_until
+from .harness import ProcessOwner, wait_until
 
 # A small task keeps hypothesis fast; the real Fetch spec is exercised by the fixed-example tests.
 TASK = TaskSpec(
@@ -1107,3 +1107,23 @@ def test_open_session_failure_is_a_session_error() -> None:
         config = SessionConfig(listen=(f"tcp/127.0.0.1:{taken.getsockname()[1]}",))
         with pytest.raises(SessionError, match="cannot open a zenoh session"):
             open_session(config).close()
+
+
+# What importing the wire contract loads, in a fresh interpreter (the import contracts of pyproject.toml check the
+# same statically; this checks the lazy package __init__ files too).
+SIMULATOR_MODULES = ("mujoco", "gymnasium", "gymnasium_robotics")
+
+
+def test_the_protocol_and_the_config_load_no_simulator(processes: ProcessOwner) -> None:
+    # A fresh interpreter: this one has long since imported the envs for other tests.
+    script = (
+        "import sys\n"
+        "import dcrl.core.config\n"
+        "import dcrl.protocol\n"
+        "from dcrl.core.envs import TASKS, TaskSpec, task_spec\n"
+        "assert isinstance(task_spec('dcrl/FetchThrowBall-v0'), TaskSpec) and 'FetchPush-v4' in TASKS\n"
+        f"print(' '.join(name for name in {SIMULATOR_MODULES!r} if name in sys.modules))\n"
+    )
+    result = processes.run([sys.executable, "-c", script], timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "", f"importing the protocol and the config loaded {result.stdout.strip()}"

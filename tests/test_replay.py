@@ -15,8 +15,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcrl.data import Episode
-from dcrl.envs import TaskSpec, make_reward_function, task_spec
+from dcrl.core.data import Episode
+from dcrl.core.envs import TaskSpec, make_reward_function, task_spec
 from dcrl.services.learner import (
     EpisodeReplayBuffer,
     concatenate,

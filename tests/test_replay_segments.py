@@ -10,10 +10,10 @@ import pytest
 import torch
 
 import dcrl.services.learner.loop as loop_module
-from dcrl.checkpoint import load_checkpoint, save_atomically
-from dcrl.config import RunConfig
-from dcrl.runs import RunFolder
-from dcrl.serial import SerialTrainer
+from dcrl.app.serial import SerialTrainer
+from dcrl.core.checkpoint import load_checkpoint, save_atomically
+from dcrl.core.config import RunConfig
+from dcrl.core.runs import RunFolder
 
 ARRAYS = ("observation", "achieved_goal", "action", "goal")
 

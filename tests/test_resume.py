@@ -12,14 +12,14 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-import dcrl.api
-from dcrl.checkpoint import load_checkpoint, save_atomically
-from dcrl.cli import app, build_config
-from dcrl.config import Precision, RunConfig, Strategy, resolve_precision
-from dcrl.errors import ConfigError
-from dcrl.presets import preset_names, preset_settings
-from dcrl.runs import RunFolder, RunFolderExistsError, read_metrics, trained_serially
-from dcrl.serial import SerialTrainer
+import dcrl.app.api
+from dcrl.app.cli import app, build_config
+from dcrl.app.serial import SerialTrainer
+from dcrl.core.checkpoint import load_checkpoint, save_atomically
+from dcrl.core.config import Precision, RunConfig, Strategy, resolve_precision
+from dcrl.core.errors import ConfigError
+from dcrl.core.presets import preset_names, preset_settings
+from dcrl.core.runs import RunFolder, RunFolderExistsError, read_metrics, trained_serially
 
 from .harness import wait_until
 
@@ -77,7 +77,7 @@ def test_a_preset_extends_another_and_a_bad_extension_is_refused(tmp_path, monke
     (tmp_path / "loop2.toml").write_text('extends = "loop"\n')
     (tmp_path / "typo.toml").write_text('extends = "bsae"\n')
     # The presets module reads its files through `resources`: a stand-in there, not in importlib for everyone.
-    monkeypatch.setattr("dcrl.presets.resources", types.SimpleNamespace(files=lambda package: tmp_path))
+    monkeypatch.setattr("dcrl.core.presets.resources", types.SimpleNamespace(files=lambda package: tmp_path))
     # The child's own defaults go on top of everything the base gives the task, the base's task table included.
     assert preset_settings("child", "FetchPush-v4") == {"ddpg": {"batch_size": 64, "gamma": 0.5}}
     # On FetchSlide the child's defaults beat the base's task table (gamma), and its own task table goes on top.
@@ -254,9 +254,9 @@ def test_dcrl_train_resume_without_serial_continues_the_run_in_the_mode_of_its_c
 
     def recorded(config, serial, **kwargs):
         modes.append(serial)
-        return dcrl.api.TrainResult(run, (), stopped=False)
+        return dcrl.app.api.TrainResult(run, (), stopped=False)
 
-    monkeypatch.setattr(dcrl.api, "train", recorded)
+    monkeypatch.setattr(dcrl.app.api, "train", recorded)
     inferred = CliRunner().invoke(app, ["train", "--resume", str(run)])
     explicit = CliRunner().invoke(app, ["train", "--serial", "--resume", str(run)])
     if checkpoints:
@@ -310,7 +310,7 @@ def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resum
 
 
 def test_a_run_extended_past_its_budget_goes_back_onto_the_epoch_grid(tmp_path):
-    from dcrl.runs import next_evaluation
+    from dcrl.core.runs import next_evaluation
 
     assert [next_evaluation(at, 300, 1000) for at in (-1, 0, 300, 900)] == [300, 300, 600, 1000]
     assert next_evaluation(1000, 300, 1500) == 1200  # after an off-grid evaluation at the old budget
@@ -323,7 +323,7 @@ def test_a_run_extended_past_its_budget_goes_back_onto_the_epoch_grid(tmp_path):
 
 
 def test_a_metrics_row_cut_by_a_crash_mid_write_is_no_epoch_and_goes_on_resume(tmp_path):
-    from dcrl.runs import METRIC_COLUMNS, EpochMetrics
+    from dcrl.core.runs import METRIC_COLUMNS, EpochMetrics
 
     config = RunConfig(env_id="FetchReach-v4", run_dir=str(tmp_path))
     folder = RunFolder(tmp_path, config, tensorboard=False)
@@ -346,7 +346,7 @@ def test_a_run_folder_has_one_writer_and_the_lock_goes_with_its_process(processe
     import signal
     import sys
 
-    from dcrl.runs import RUN_LOCK, RunFolderBusyError, holding_run_folder, lock_holder
+    from dcrl.core.runs import RUN_LOCK, RunFolderBusyError, holding_run_folder, lock_holder
 
     run = tmp_path / "run"
     with holding_run_folder(run):
@@ -360,7 +360,8 @@ def test_a_run_folder_has_one_writer_and_the_lock_goes_with_its_process(processe
     assert not run.exists()  # a folder the lock created and nothing else wrote into (a failed start) is gone again
 
     holder = processes.start(
-        [sys.executable, "-c", "import sys, time; from pathlib import Path; from dcrl.runs import holding_run_folder\n"
+        [sys.executable, "-c", "import sys, time; from pathlib import Path\n"
+         "from dcrl.core.runs import holding_run_folder\n"
          f"with holding_run_folder(Path({str(run)!r})):\n    print('held', flush=True); time.sleep(600)"],
         log=tmp_path / "holder.log",
     )  # fmt: skip
@@ -381,7 +382,7 @@ def test_one_learner_and_one_curriculum_per_folder_however_they_were_started(tmp
     """A learner or curriculum started by hand (or a second compose project) on a folder whose own service lives
     would interleave its checkpoints with the living one's: it is refused before it writes, naming the holder; the
     learner and the curriculum of one run share the folder, and `dcrl train`'s run lock sits beside them."""
-    from dcrl.runs import SERVICE_LOCKS, RunFolderBusyError, holding_run_folder, lock_holder
+    from dcrl.core.runs import SERVICE_LOCKS, RunFolderBusyError, holding_run_folder, lock_holder
 
     run = tmp_path / "run"
     run.mkdir()
@@ -408,8 +409,8 @@ def test_the_services_of_a_distributed_run_hold_its_folder_while_they_live(tmp_p
     its launcher died (SIGKILL) keeps the folder held, and the kernel frees it with the last of them."""
     import sys
 
-    from dcrl.runs import RUN_LOCK, RunFolderBusyError, holding_run_folder, lock_holder
-    from dcrl.supervisor import command_starter
+    from dcrl.core.runs import RUN_LOCK, RunFolderBusyError, holding_run_folder, lock_holder
+    from dcrl.services.supervisor import command_starter
 
     run = tmp_path / "run"
     with holding_run_folder(run) as folder_lock:

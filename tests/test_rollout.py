@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from dcrl.agent.goals import ExplorationGoals
-from dcrl.agent.rollout import ExplorationNoise, evaluate, run_episode
-from dcrl.data import CurriculumState, DensityGoals
-from dcrl.envs import make_env, task_spec
+from dcrl.core.agent.goals import ExplorationGoals
+from dcrl.core.agent.rollout import ExplorationNoise, evaluate, run_episode
+from dcrl.core.data import CurriculumState, DensityGoals
+from dcrl.core.envs import make_env, task_spec
 from dcrl.protocol import decode_episode, encode_episode
 
 

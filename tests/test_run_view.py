@@ -8,10 +8,10 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from dcrl.cli import app
-from dcrl.monitor import STATUS_COLUMNS, row_alert, row_cells, show_json, show_table
+from dcrl.app.cli import app
+from dcrl.app.monitor import STATUS_COLUMNS, row_alert, row_cells, show_json, show_table
+from dcrl.app.run_view import PRESENT_SECONDS, RunView, StatusLog, run_view
 from dcrl.protocol import Status
-from dcrl.run_view import PRESENT_SECONDS, RunView, StatusLog, run_view
 
 NOW = 1_000_000.0
 

@@ -25,14 +25,14 @@ from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from typer.testing import CliRunner
 
-from dcrl.cli import app
-from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
-from dcrl.errors import ConfigError
-from dcrl.launch import free_loopback_port
+from dcrl.app.cli import app
+from dcrl.app.launch import free_loopback_port
+from dcrl.app.security import ROUTER, Role, access_control, common_name, issue, load_ca, make_ca
+from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.errors import ConfigError
+from dcrl.core.runs import read_metrics
 from dcrl.protocol import Keys, Status, decode_status, encode_status
 from dcrl.protocol.session import SessionConfig, SessionError, open_session
-from dcrl.runs import read_metrics
-from dcrl.security import ROUTER, Role, access_control, common_name, issue, load_ca, make_ca
 
 from .harness import ProcessOwner, accepts, wait_until
 

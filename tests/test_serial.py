@@ -10,10 +10,10 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from dcrl.cli import app
-from dcrl.config import RunConfig, ScheduleConfig, Strategy
-from dcrl.runs import METRIC_COLUMNS, read_metrics
-from dcrl.serial import SerialTrainer
+from dcrl.app.cli import app
+from dcrl.app.serial import SerialTrainer
+from dcrl.core.config import RunConfig, ScheduleConfig, Strategy
+from dcrl.core.runs import METRIC_COLUMNS, read_metrics
 
 
 def small_config(env_id: str = "FetchPush-v4", seed: int = 5) -> RunConfig:

@@ -15,10 +15,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from dcrl import data
-from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core import data
+from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.runs import read_metrics
 from dcrl.protocol import decode_episode, decode_metrics, decode_test_result, encode_test_result
-from dcrl.runs import read_metrics
 
 from .harness import Monitor, ProcessOwner, Services, children, port_is_bound
 

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from dcrl.experiment.folders import Executor, Outcome, read_progress
-from dcrl.experiment.state import StateFile, StateRecord, lock_path
-from dcrl.runs import lock_holder
+from dcrl.app.experiment.folders import Executor, Outcome, read_progress
+from dcrl.app.experiment.state import StateFile, StateRecord, lock_path
+from dcrl.core.runs import lock_holder
 
 EVAL_EVERY = 500
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
 
 from .harness import Monitor, ProcessOwner, Services
 

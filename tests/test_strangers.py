@@ -15,10 +15,10 @@ import time
 import numpy as np
 import zenoh
 
-from dcrl.agent.policy import weight_templates
-from dcrl.config import CurriculumConfig, RunConfig, ScheduleConfig
-from dcrl.data import NormalizerStats, PolicySnapshot
-from dcrl.data import TestResult as Result
+from dcrl.core.agent.policy import weight_templates
+from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.data import NormalizerStats, PolicySnapshot
+from dcrl.core.data import TestResult as Result
 from dcrl.protocol import Keys, encode_episode, encode_policy, encode_test_result
 from dcrl.services.actor.following import MAX_CLOCK_SKEW_MS, Verdict, live_learner, policy_verdict
 

@@ -13,19 +13,19 @@ import numpy as np
 import pytest
 import torch
 
-from dcrl.agent.goals import (
+from dcrl.core.agent.goals import (
     ExplorationGoals,
     MatchedTaskGoals,
     RarestReachableGoals,
     TaskGoals,
     make_goal_selector,
 )
-from dcrl.agent.policy import Policy, weight_templates
-from dcrl.agent.rollout import ExplorationNoise, run_episode
-from dcrl.config import CherConfig, CurriculumConfig, DDPGConfig, MegaConfig, ReplayConfig, RunConfig, Strategy
-from dcrl.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
-from dcrl.envs import make_env, make_reward_function, place_task, task_spec
-from dcrl.errors import ConfigError
+from dcrl.core.agent.policy import Policy, weight_templates
+from dcrl.core.agent.rollout import ExplorationNoise, run_episode
+from dcrl.core.config import CherConfig, CurriculumConfig, DDPGConfig, MegaConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.core.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
+from dcrl.core.envs import make_env, make_reward_function, place_task, task_spec
+from dcrl.core.errors import ConfigError
 from dcrl.protocol import WeightMismatchError, decode_curriculum, decode_policy, encode_curriculum, encode_policy
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.learner import Learner

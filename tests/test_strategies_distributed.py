@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import pytest
 
-from dcrl.config import (
+from dcrl.core.config import (
     CurriculumConfig,
     DDPGConfig,
     HggConfig,

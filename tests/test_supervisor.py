@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from dcrl.supervisor import Event, RestartPolicy, Supervisor, command_starter
+from dcrl.services.supervisor import Event, RestartPolicy, Supervisor, command_starter
 
 PYTHON = sys.executable
 FAST = RestartPolicy(first_delay=0.1, max_delay=0.3, healthy_after=30.0, max_restarts=3)
@@ -127,7 +127,7 @@ def test_restarts_disabled_reports_the_first_crash(supervisor: Supervisor) -> No
 
 def test_a_router_stops_when_the_process_that_started_it_is_gone(processes, tmp_path: Path) -> None:
     """`dcrl router` watches its launcher like every service: a SIGKILLed launcher leaves no router behind."""
-    from dcrl.launch import free_loopback_port
+    from dcrl.app.launch import free_loopback_port
 
     from .harness import alive, wait_until
 

@@ -19,13 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dcrl import seeding
-from dcrl.agent.goals import make_goal_selector
-from dcrl.agent.policy import Policy, weight_templates
-from dcrl.agent.rollout import ExplorationNoise, run_episode
-from dcrl.config import RunConfig
-from dcrl.data import CurriculumState, PolicySnapshot
-from dcrl.envs import make_env
+from dcrl.core import seeding
+from dcrl.core.agent.goals import make_goal_selector
+from dcrl.core.agent.policy import Policy, weight_templates
+from dcrl.core.agent.rollout import ExplorationNoise, run_episode
+from dcrl.core.config import RunConfig
+from dcrl.core.data import CurriculumState, PolicySnapshot
+from dcrl.core.envs import make_env
 from dcrl.protocol import (
     EPISODE_QOS,
     Credits,
@@ -43,7 +43,7 @@ from dcrl.services.runtime import (
     configure_logging,
     install_signal_handlers,
 )
-from dcrl.supervisor import ChildProcess, RestartPolicy, SpawnedProcess, Starter, Supervisor
+from dcrl.services.supervisor import ChildProcess, RestartPolicy, SpawnedProcess, Starter, Supervisor
 
 log = logging.getLogger("dcrl.actor")
 

@@ -5,7 +5,7 @@ density among candidates the agent can still reach (critic value at or above a c
 goal with probability alpha = 1 / max(beta + KL(p_dg || p_ag), 1), so the agent moves to the task's goals as the
 achieved goals come to cover them. The curriculum keeps the achieved goals and the density; it publishes candidates
 with their log densities, the cutoff and alpha. The actor values the candidates with its critic and chooses
-(`dcrl.agent.mega`).
+(`dcrl.core.agent.mega`).
 
 What the authors' code (spitis/mrl) does, and where this module departs from it:
 

@@ -3,7 +3,7 @@
 Each keeps what its method needs from the finished episodes and publishes it as its typed payload:
 `RarestGoalCurriculum` (mega, omega) achieved goals with their density and the value cutoff, `MatchingCurriculum`
 (hgg) tasks matched to hindsight goals, `TrajectoryRarityCurriculum` (mep) a mixture over trajectories. The actors
-choose from the payload (dcrl/agent/goals.py), the learner samples with it (services/learner/learner.py).
+choose from the payload (dcrl/core/agent/goals.py), the learner samples with it (services/learner/learner.py).
 docs/strategies.md says how each follows its authors' code and where it departs from it, and why.
 """
 
@@ -14,12 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from dcrl import seeding
-from dcrl.agent.policy import Policy
-from dcrl.checkpoint import array_to_tensor, arrays_to_tensors, tensor_to_array, tensors_to_arrays
-from dcrl.config import RunConfig, Strategy
-from dcrl.data import CurriculumState, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
-from dcrl.envs import make_env
+from dcrl.core import seeding
+from dcrl.core.agent.policy import Policy
+from dcrl.core.checkpoint import array_to_tensor, arrays_to_tensors, tensor_to_array, tensors_to_arrays
+from dcrl.core.config import RunConfig, Strategy
+from dcrl.core.data import CurriculumState, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
+from dcrl.core.envs import make_env
 
 from .achieved_density import (
     CutoffController,

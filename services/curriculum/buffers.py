@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from dcrl.checkpoint import array_to_tensor, tensor_to_array
+from dcrl.core.checkpoint import array_to_tensor, tensor_to_array
 
 
 class GoalBuffer:

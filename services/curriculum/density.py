@@ -7,7 +7,7 @@ import math
 import numpy as np
 from sklearn.neighbors import KernelDensity
 
-from dcrl.config import BandwidthRule
+from dcrl.core.config import BandwidthRule
 
 
 def rule_of_thumb_bandwidth(rule: BandwidthRule, n: int, d: int) -> float:

@@ -51,7 +51,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from dcrl.checkpoint import array_to_tensor
+from dcrl.core.checkpoint import array_to_tensor
 
 # Elements of each (chunk, T+1, J) array built per chunk of trajectories in `hgg_cost_matrix`: 2**21 float64 are
 # 16 MiB, so P = 1000, T+1 = 51, J = 50 takes 2 chunks, at most about 50 MiB at once whatever P is.
@@ -121,7 +121,7 @@ class TrajectoryPool:
         return True
 
     def add_episode(self, episode: Any) -> bool:
-        """`insert` of a finished episode (`dcrl.data.Episode`): its achieved goals and its first observation."""
+        """`insert` of a finished episode (`dcrl.core.data.Episode`): its achieved goals and its first observation."""
         return self.insert(episode.achieved_goal, episode.observation[0])
 
     def trajectories(self) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +139,7 @@ class TrajectoryPool:
         return padding_copies(self._size, self.capacity)
 
     def state_dict(self) -> dict[str, Any]:
-        """The kept trajectories oldest first, as tensors (what `dcrl.checkpoint` saves), and the settings."""
+        """The kept trajectories oldest first, as tensors (what `dcrl.core.checkpoint` saves), and the settings."""
         achieved, initial = self.trajectories()
         return {
             "capacity": self.capacity,

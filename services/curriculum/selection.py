@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from dcrl.config import Ranking
+from dcrl.core.config import Ranking
 
 
 def _check_densities(density: np.ndarray) -> np.ndarray:

@@ -23,10 +23,10 @@ import logging
 import math
 from pathlib import Path
 
-from dcrl.agent.policy import Policy, weight_templates
-from dcrl.checkpoint import load_checkpoint, save_atomically
-from dcrl.config import RunConfig
-from dcrl.data import (
+from dcrl.core.agent.policy import Policy, weight_templates
+from dcrl.core.checkpoint import load_checkpoint, save_atomically
+from dcrl.core.config import RunConfig
+from dcrl.core.data import (
     CurriculumPayload,
     CurriculumState,
     DensityGoals,
@@ -35,9 +35,9 @@ from dcrl.data import (
     MatchedTasks,
     TestResult,
 )
-from dcrl.goal_scatter import GoalRecorder, load_renderer
+from dcrl.core.goal_scatter import GoalRecorder, load_renderer
+from dcrl.core.runs import CURRICULUM_CHECKPOINT
 from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_policy, decode_test_result, encode_curriculum
-from dcrl.runs import CURRICULUM_CHECKPOINT
 from dcrl.services.runtime import Inbox, KeyedInbox, ServiceRuntime
 
 from .strategy import GoalStrategy, make_goal_strategy

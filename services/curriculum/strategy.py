@@ -10,12 +10,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from dcrl import seeding
-from dcrl.agent.policy import Policy
-from dcrl.checkpoint import array_to_tensor, tensor_to_array
-from dcrl.config import CurriculumConfig, RunConfig, Strategy
-from dcrl.data import CurriculumState, DensityGoals, Episode
-from dcrl.envs import TaskSpec
+from dcrl.core import seeding
+from dcrl.core.agent.policy import Policy
+from dcrl.core.checkpoint import array_to_tensor, tensor_to_array
+from dcrl.core.config import CurriculumConfig, RunConfig, Strategy
+from dcrl.core.data import CurriculumState, DensityGoals, Episode
+from dcrl.core.envs import TaskSpec
 
 from .baselines import MatchingCurriculum, RarestGoalCurriculum, TrajectoryRarityCurriculum, check_strategy
 from .buffers import GoalBuffer

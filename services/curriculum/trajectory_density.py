@@ -6,7 +6,7 @@ goal, 51 x 3 = 153 numbers on the Fetch tasks), as the authors' code does: sklea
 Dirichlet-distribution weight prior, 3 components, full covariances (sklearn's default, which that code keeps).
 
 In dcrl the curriculum fits the model off the learner's critical path, on its own `TrajectoryBuffer` of recent
-trajectories, and publishes the mixture (`dcrl.trajectories.GaussianMixtureParameters`, on the wire a
+trajectories, and publishes the mixture (`dcrl.core.trajectories.GaussianMixtureParameters`, on the wire a
 `TrajectoryDensity`); the learner scores its replay episodes with them in numpy
 (`dcrl.services.learner.priorities.mixture_log_density`) and samples episodes by rank.
 """
@@ -21,7 +21,7 @@ from scipy.special import digamma
 from sklearn.mixture import BayesianGaussianMixture
 from threadpoolctl import threadpool_limits
 
-from dcrl.trajectories import GaussianMixtureParameters
+from dcrl.core.trajectories import GaussianMixtureParameters
 
 # The curriculum's default window of trajectories. MEP refits once per epoch on the whole replay buffer; the paper
 # regime's epoch is 1,600 episodes, so 2,000 recent trajectories cover a little more than one epoch, which is the

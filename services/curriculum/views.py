@@ -1,8 +1,8 @@
 """The curriculum's goal views written off its message path: a thread of their own, one view waiting at most.
 
-Drawing a view (matplotlib, `dcrl.goal_scatter.render_goal_view`) takes about a second on a busy machine; done where
-the messages are taken in, a burst of test results stops the curriculum for as many seconds (its status goes stale,
-episodes pile up). Here the service hands a closed view over and goes on; the thread saves it into the run folder
+Drawing a view (matplotlib, `dcrl.core.goal_scatter.render_goal_view`) takes about a second on a busy machine; done
+where the messages are taken in, a burst of test results stops the curriculum for as many seconds (its status goes
+stale, episodes pile up). Here the service hands a closed view over and goes on; the thread saves it into the run folder
 and adds its image to `<run_dir>/curriculum` (TensorBoard). A view handed over while another still waits replaces
 it, and is counted in `dropped`: the service closes at most one epoch per half an epoch of episodes, so this happens
 only when drawing falls that far behind.
@@ -15,7 +15,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from dcrl.goal_scatter import GoalView, write_goal_view
+from dcrl.core.goal_scatter import GoalView, write_goal_view
 
 log = logging.getLogger("dcrl.curriculum")
 

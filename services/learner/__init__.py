@@ -1,7 +1,7 @@
 """The learner core as plain library code: episode replay, HER and transition augmentation, DDPG, the `Learner`
 that ties them together, the samples-per-insert rate limiter, and the training loop (`loop.TrainingLoop`) that the
 serial trainer and the learner service both feed. No transport lives here but in `service.py`; the model it trains
-(networks, normalizers, the acting policy) is `dcrl.agent`, shared with the actors."""
+(networks, normalizers, the acting policy) is `dcrl.core.agent`, shared with the actors."""
 
 from .ddpg import DDPG, UpdateMetrics
 from .learner import Learner

@@ -29,11 +29,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from dcrl.agent.networks import MAX_ACTION, Actor, Critic, init_weights, weights_to_numpy
-from dcrl.agent.normalizer import RunningNormalizer
-from dcrl.config import DDPGConfig, Precision, resolve_precision
-from dcrl.data import Episode, PolicySnapshot
-from dcrl.envs import TaskSpec
+from dcrl.core.agent.networks import MAX_ACTION, Actor, Critic, init_weights, weights_to_numpy
+from dcrl.core.agent.normalizer import RunningNormalizer
+from dcrl.core.config import DDPGConfig, Precision, resolve_precision
+from dcrl.core.data import Episode, PolicySnapshot
+from dcrl.core.envs import TaskSpec
 
 from .sampling import TransitionBatch, her_future_goals
 

@@ -14,12 +14,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcrl import seeding
-from dcrl.checkpoint import arrays_to_tensors, load_checkpoint, save_atomically, tensors_to_arrays
-from dcrl.config import RunConfig, Strategy
-from dcrl.data import CurriculumState, DensityGoals, Episode, PolicySnapshot, TrajectoryDensity
-from dcrl.envs import RewardFunction
-from dcrl.trajectories import trajectory_features
+from dcrl.core import seeding
+from dcrl.core.checkpoint import arrays_to_tensors, load_checkpoint, save_atomically, tensors_to_arrays
+from dcrl.core.config import RunConfig, Strategy
+from dcrl.core.data import CurriculumState, DensityGoals, Episode, PolicySnapshot, TrajectoryDensity
+from dcrl.core.envs import RewardFunction
+from dcrl.core.trajectories import trajectory_features
 
 from .cher import CherParameters
 from .ddpg import DDPG, UpdateMetrics, mean_metrics

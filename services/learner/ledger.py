@@ -12,7 +12,7 @@ from __future__ import annotations
 import collections
 from dataclasses import dataclass, field
 
-from dcrl.data import Episode
+from dcrl.core.data import Episode
 from dcrl.protocol import Credits
 
 PENDING_PER_ACTOR = 16

@@ -3,7 +3,7 @@
 `TrainingLoop` owns the `Learner`, the samples-per-insert limiter, the open epoch's tally, the evaluation schedule
 with its env and generator, the stop rule and the resume state of all of these, and writes the epochs and learner
 checkpoints into the run folder. It never plays an episode and never talks to anyone: its caller hands it episodes
-and policies. `dcrl train --serial` (`dcrl/serial.py`) plays a round of episodes with its own actors' envs, inserts
+and policies. `dcrl train --serial` (`dcrl/app/serial.py`) plays a round of episodes with its own actors' envs, inserts
 them all, trains every update they are owed at once and hands its actors the new policy; the learner service
 (`service.py`) inserts the episodes its ledger received over Zenoh one at a time as `may_insert` allows, trains the
 updates owed in bulks that end at each broadcast, and publishes weights, test results and metrics. Both evaluate on
@@ -21,14 +21,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dcrl.agent.policy import Policy
-from dcrl.agent.rollout import evaluate
-from dcrl.checkpoint import save_atomically
-from dcrl.config import RunConfig
-from dcrl.data import Episode
-from dcrl.envs import make_env, make_reward_function
-from dcrl.runs import EpochMetrics, EpochTally, RunFolder, UpdateWindowTally, next_evaluation
-from dcrl.seeding import evaluation_env_seed, evaluation_rng
+from dcrl.core.agent.policy import Policy
+from dcrl.core.agent.rollout import evaluate
+from dcrl.core.checkpoint import save_atomically
+from dcrl.core.config import RunConfig
+from dcrl.core.data import Episode
+from dcrl.core.envs import make_env, make_reward_function
+from dcrl.core.runs import EpochMetrics, EpochTally, RunFolder, UpdateWindowTally, next_evaluation
+from dcrl.core.seeding import evaluation_env_seed, evaluation_rng
 
 from .learner import Learner
 from .rate_limiter import run_rate_limiter

@@ -16,7 +16,7 @@ from typing import Any, Protocol
 import numpy as np
 from scipy.stats import rankdata
 
-from dcrl.trajectories import GaussianMixtureParameters
+from dcrl.core.trajectories import GaussianMixtureParameters
 
 # Rows of features scored at once: (rows, D) float64 temporaries per component stay near 5 MB for D = 153.
 DEFAULT_CHUNK_ROWS = 4096

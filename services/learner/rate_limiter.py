@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 
-from dcrl.config import RunConfig
+from dcrl.core.config import RunConfig
 
 
 class SamplesPerInsertLimiter:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dcrl.data import Episode
-from dcrl.envs import TaskSpec
+from dcrl.core.data import Episode
+from dcrl.core.envs import TaskSpec
 
 
 class EpisodeReplayBuffer:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dcrl.envs import RewardFunction
+from dcrl.core.envs import RewardFunction
 
 from .cher import CherParameters
 from .replay import EpisodeReplayBuffer
@@ -129,7 +129,7 @@ def gather_transitions(
     if reward.shape != episode.shape:
         raise ValueError(
             f"reward function returned shape {reward.shape} for a batch of {episode.shape[0]}; it must be batched "
-            "(achieved_goal[B, G], goal[B, G]) -> reward[B], as dcrl.envs.make_reward_function builds it"
+            "(achieved_goal[B, G], goal[B, G]) -> reward[B], as dcrl.core.envs.make_reward_function builds it"
         )
     return TransitionBatch(
         observation=buffer.observation_rows.take(row, axis=0),

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcrl.checkpoint import load_checkpoint, save_atomically
+from dcrl.core.checkpoint import load_checkpoint, save_atomically
 
 from .replay import EpisodeReplayBuffer
 

@@ -18,9 +18,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from dcrl.agent.policy import Policy
-from dcrl.config import RunConfig
-from dcrl.data import CurriculumState, PolicySnapshot, TestResult
+from dcrl.core.agent.policy import Policy
+from dcrl.core.config import RunConfig
+from dcrl.core.data import CurriculumState, PolicySnapshot, TestResult
+from dcrl.core.runs import LEARNER_CHECKPOINT, EpochMetrics, RunFolder
 from dcrl.protocol import (
     CURRICULUM_QOS,
     METRICS_QOS,
@@ -36,7 +37,6 @@ from dcrl.protocol import (
     encode_policy,
     encode_test_result,
 )
-from dcrl.runs import LEARNER_CHECKPOINT, EpochMetrics, RunFolder
 from dcrl.services.runtime import KeyedInbox, Received, ServiceRuntime
 
 from .ledger import MAX_ACTORS, EpisodeLedger

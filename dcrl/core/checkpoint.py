@@ -1,0 +1,105 @@
+"""Checkpoint files: written atomically, read without unpickling arbitrary objects.
+
+A checkpoint is a nested dict of tensors, numbers, strings, lists and dicts (numpy generator states are dicts of
+ints), saved with torch.save and read with `torch.load(weights_only=True)`, which refuses anything else: a
+checkpoint from a stranger cannot run code. Writes go to a temporary file that is flushed to disk and then renamed
+over the old one, so a crash mid-write leaves the previous checkpoint whole; the folder is flushed too, so a file
+that `save_atomically` returned from is on disk under its name (what the replay segments of a resume checkpoint
+rely on before deleting the files it no longer lists).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dcrl.core.data import NormalizerStats, PolicySnapshot
+
+
+def save_atomically(state: dict[str, Any], path: Path) -> None:
+    """torch.save to `path`.tmp, fsync, rename over `path` (rename is atomic on POSIX), fsync the folder."""
+    temporary = path.with_name(path.name + ".tmp")
+    with temporary.open("wb") as handle:
+        torch.save(state, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
+    fsync_folder(path.parent)
+
+
+def fsync_folder(folder: Path) -> None:
+    """Flush a folder's entries to disk, so the renames in it survive a crash of the machine."""
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint written by `save_atomically`, loaded onto the CPU with weights-only unpickling."""
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    state = torch.load(path, weights_only=True, map_location="cpu")
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is not a dcrl checkpoint (it holds a {type(state).__name__}, not a dict)")
+    return state
+
+
+def array_to_tensor(array: np.ndarray) -> torch.Tensor:
+    """A copy of a numpy array as a tensor, for a checkpoint."""
+    return torch.from_numpy(np.array(array, copy=True))
+
+
+def tensor_to_array(tensor: torch.Tensor, dtype: type[np.generic] = np.float32) -> np.ndarray:
+    return tensor.numpy().astype(dtype, copy=True)
+
+
+def snapshot_state(snapshot: PolicySnapshot) -> dict[str, Any]:
+    return {
+        "version": snapshot.version,
+        "actor_weights": {name: array_to_tensor(value) for name, value in snapshot.actor_weights.items()},
+        "critic_weights": {name: array_to_tensor(value) for name, value in snapshot.critic_weights.items()},
+        "observation_stats": [
+            array_to_tensor(snapshot.observation_stats.mean),
+            array_to_tensor(snapshot.observation_stats.std),
+        ],
+        "goal_stats": [array_to_tensor(snapshot.goal_stats.mean), array_to_tensor(snapshot.goal_stats.std)],
+    }
+
+
+def snapshot_from_state(state: dict[str, Any]) -> PolicySnapshot:
+    return PolicySnapshot(
+        version=int(state["version"]),
+        actor_weights={name: tensor_to_array(value) for name, value in state["actor_weights"].items()},
+        # Checkpoints written before strategies valued goals have no critic here: none was sent then either.
+        critic_weights={name: tensor_to_array(value) for name, value in state.get("critic_weights", {}).items()},
+        observation_stats=NormalizerStats(*(tensor_to_array(t) for t in state["observation_stats"])),
+        goal_stats=NormalizerStats(*(tensor_to_array(t) for t in state["goal_stats"])),
+    )
+
+
+def arrays_to_tensors(state: Any) -> Any:
+    """A state of nested dicts and lists with every numpy array turned into a tensor: weights-only loadable."""
+    if isinstance(state, np.ndarray):
+        return array_to_tensor(state)
+    if isinstance(state, dict):
+        return {key: arrays_to_tensors(value) for key, value in state.items()}
+    if isinstance(state, list):
+        return [arrays_to_tensors(value) for value in state]
+    return state
+
+
+def tensors_to_arrays(state: Any) -> Any:
+    """The inverse of `arrays_to_tensors`: every tensor of a loaded state back into a numpy array."""
+    if isinstance(state, torch.Tensor):
+        return tensor_to_array(state)
+    if isinstance(state, dict):
+        return {key: tensors_to_arrays(value) for key, value in state.items()}
+    if isinstance(state, list):
+        return [tensors_to_arrays(value) for value in state]
+    return state
