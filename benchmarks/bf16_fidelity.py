@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 from dcrl.core.agent.networks import MAX_ACTION, MLP
-from dcrl.core.config import Precision, RunConfig
+from dcrl.core.config import RunConfig
+from dcrl.core.device import Precision
 from dcrl.services.learner import Learner
 from dcrl.services.learner.ddpg import DDPG, TensorBatch
 from dcrl.services.learner.loop import TrainingLoop

@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
 from dcrl.core.runs import read_metrics
 from dcrl.protocol import Keys, Status, decode_status

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcrl.core.config import DDPGConfig, Precision
+from dcrl.core.config import DDPGConfig
+from dcrl.core.device import Precision
 from dcrl.core.envs import task_spec
 from dcrl.services.learner import DDPG
 from dcrl.services.learner.ddpg import TensorBatch

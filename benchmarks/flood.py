@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
 from dcrl.core.data import Episode
 from dcrl.core.envs import TASKS

@@ -28,7 +28,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
 from dcrl.core.data import CurriculumState, DensityGoals, Episode, NormalizerStats, PolicySnapshot, TestResult
 from dcrl.core.envs import TASKS

@@ -39,8 +39,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcrl.core.config import CurriculumConfig, DDPGConfig, Precision, ReplayConfig, RunConfig, resolve_precision
+from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig
 from dcrl.core.data import Episode
+from dcrl.core.device import Precision, resolve_precision
 from dcrl.core.envs import TaskSpec, make_reward_function
 from dcrl.services.learner import DDPG, Learner
 from dcrl.services.learner.ddpg import TensorBatch, mean_metrics

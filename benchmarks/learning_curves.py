@@ -16,8 +16,9 @@ import multiprocessing
 import time
 from pathlib import Path
 
-from dcrl.app.cli import build_config
-from dcrl.app.plots import load_curves, plot_curves
+from dcrl.app.cli.config_flags import build_config
+from dcrl.app.plots.curves import load_curves
+from dcrl.app.plots.figure import plot_curves
 from dcrl.core.config import RunConfig
 from dcrl.core.runs import RunFolder, read_metrics
 

@@ -15,7 +15,7 @@ import csv
 import time
 from pathlib import Path
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
 from dcrl.protocol import Keys, decode_status
 from dcrl.protocol.session import SessionConfig

@@ -15,7 +15,7 @@ import multiprocessing
 import time
 from pathlib import Path
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
 from dcrl.core.config import RunConfig
 from dcrl.protocol import Keys, decode_status

@@ -18,7 +18,7 @@ import os
 import time
 from pathlib import Path
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import run_local
 from dcrl.app.serial import SerialTrainer
 from dcrl.core.runs import RunFolder, read_metrics

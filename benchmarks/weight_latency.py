@@ -19,7 +19,7 @@ import time
 
 import msgpack
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import free_loopback_port
 from dcrl.core.config import RunConfig
 from dcrl.protocol import POLICY_QOS, Keys, declare_publisher, decode_policy, encode_policy

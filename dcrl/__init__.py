@@ -34,9 +34,9 @@ if TYPE_CHECKING:
     from dcrl.core.config import RunConfig as RunConfig
     from dcrl.core.config import Strategy as Strategy
     from dcrl.core.errors import ConfigError as ConfigError
+    from dcrl.core.metrics import EpochMetrics as EpochMetrics
     from dcrl.core.presets import preset_names as preset_names
     from dcrl.core.presets import preset_settings as preset_settings
-    from dcrl.core.runs import EpochMetrics as EpochMetrics
     from dcrl.core.runs import RunFolderExistsError as RunFolderExistsError
     from dcrl.core.runs import load_run_config as load_run_config
     from dcrl.core.runs import read_metrics as read_metrics
@@ -52,7 +52,7 @@ _LAZY = {
     "load_policy": "dcrl.app.play",  # torch and the simulator
     "preset_names": "dcrl.core.presets",
     "preset_settings": "dcrl.core.presets",
-    "EpochMetrics": "dcrl.core.runs",
+    "EpochMetrics": "dcrl.core.metrics",
     "RunFolderExistsError": "dcrl.core.runs",
     "load_run_config": "dcrl.core.runs",
     "read_metrics": "dcrl.core.runs",

@@ -4,7 +4,6 @@
 """
 
 from .codec import (
-    WIRE_DTYPE,
     decode_credits,
     decode_curriculum,
     decode_episode,
@@ -22,6 +21,7 @@ from .codec import (
     encode_stop,
     encode_test_result,
 )
+from .fields import WIRE_DTYPE
 from .keys import InvalidKeyNameError, Keys, Service, check_chunk
 from .messages import (
     DEFAULT_LIMITS,

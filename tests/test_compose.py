@@ -11,8 +11,9 @@ import typer
 import yaml
 from typer.testing import CliRunner
 
-from dcrl.cli import app
-from dcrl.security import ROUTER, Files
+from dcrl.app.cli import app
+from dcrl.app.security.access import ROUTER
+from dcrl.app.security.folder import Files
 
 COMPOSE = Path(__file__).resolve().parent.parent / "compose.yaml"
 ROLES = {"curriculum": "curriculum", "learner": "learner", "actor": "actor"}

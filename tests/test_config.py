@@ -10,7 +10,8 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from dcrl.app.cli import SETTINGS, app, build_config
+from dcrl.app.cli import app
+from dcrl.app.cli.config_flags import SETTINGS, build_config
 from dcrl.app.launch import free_loopback_port
 from dcrl.core.config import (
     ActorConfig,

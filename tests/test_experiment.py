@@ -37,14 +37,17 @@ from dcrl.app.experiment.folders import (
     read_progress,
     train_command,
 )
-from dcrl.app.experiment.grid import figure_runs, load_grid, run_folder_name
+from dcrl.app.experiment.grid import figure_runs, run_folder_name
+from dcrl.app.experiment.grid_file import load_grid
 from dcrl.app.experiment.state import RunLock, StateFile, StateRecord, lock_path
 from dcrl.app.experiment.status import RunState, run_state
-from dcrl.app.plots import labelled_curves, make_run
+from dcrl.app.plots.curves import labelled_curves
+from dcrl.app.plots.grouping import make_run
 from dcrl.core.config import Ranking, RunConfig
 from dcrl.core.errors import ConfigError
 from dcrl.core.goal_scatter import GoalView, save_goal_view
-from dcrl.core.runs import METRIC_COLUMNS, SettingDifference, config_differences, lock_holder, read_metrics
+from dcrl.core.metrics import METRIC_COLUMNS
+from dcrl.core.runs import SettingDifference, config_differences, lock_holder, read_metrics
 
 from .harness import ProcessOwner, alive, wait_until
 

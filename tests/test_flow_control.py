@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from dcrl.core.data import Episode, NormalizerStats, PolicySnapshot
-from dcrl.core.runs import EpochTally
+from dcrl.core.metrics import EpochTally
 from dcrl.protocol import Credits
 from dcrl.services.actor.service import CreditWindow
 from dcrl.services.learner.ledger import EpisodeLedger

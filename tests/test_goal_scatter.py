@@ -36,7 +36,8 @@ from dcrl.core.goal_scatter import (
     render_goal_view,
     save_goal_view,
 )
-from dcrl.core.runs import RunFolder, UpdateWindow, UpdateWindowTally, read_metrics
+from dcrl.core.metrics import UpdateWindow, UpdateWindowTally
+from dcrl.core.runs import RunFolder, read_metrics
 from dcrl.services.curriculum.service import CurriculumService
 from dcrl.services.runtime import LatestSlot, Rejections
 

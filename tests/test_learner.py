@@ -10,7 +10,8 @@ import torch
 
 from dcrl.core.agent import Policy, RunningNormalizer
 from dcrl.core.agent.policy import weight_templates
-from dcrl.core.config import CherConfig, CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.core.baseline_config import CherConfig
+from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.core.data import Episode
 from dcrl.core.envs import make_reward_function, task_spec
 from dcrl.protocol import InvalidArrayError, decode_policy, encode_policy

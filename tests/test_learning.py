@@ -21,7 +21,7 @@ import os
 import numpy as np
 import pytest
 
-from dcrl.app.cli import build_config
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import run_local
 from dcrl.app.serial import SerialTrainer
 from dcrl.core.runs import read_metrics

@@ -15,23 +15,11 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from dcrl.app.cli import app
-from dcrl.app.plots import (
-    Curve,
-    EmptyRunError,
-    curve_labels,
-    curves_from_runs,
-    describe,
-    flat_settings,
-    group_runs,
-    legend_label,
-    make_run,
-    marker_for,
-    mean_and_standard_error,
-    panels,
-    read_run,
-)
+from dcrl.app.plots.curves import Curve, curves_from_runs, describe, mean_and_standard_error
+from dcrl.app.plots.figure import legend_label, marker_for, panels
+from dcrl.app.plots.grouping import EmptyRunError, curve_labels, flat_settings, group_runs, make_run, read_run
 from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig, Strategy
-from dcrl.core.runs import METRIC_COLUMNS
+from dcrl.core.metrics import METRIC_COLUMNS
 
 HER = RunConfig(curriculum=CurriculumConfig(strategy=Strategy.HER))
 ALPHA = RunConfig(curriculum=CurriculumConfig(alpha=0.3))
@@ -46,7 +34,7 @@ def run_of(name, config, successes, every=1000):
 
 
 def write_run(folder, config, successes, every=1000):
-    """A run folder written by hand: config.json as a run writes it, metrics.csv with the columns of core/runs.py."""
+    """A run folder written by hand: config.json as a run writes it, metrics.csv with the columns of core/metrics.py."""
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     with (folder / "metrics.csv").open("w", newline="") as handle:
@@ -389,7 +377,7 @@ def test_read_run_tells_empty_runs_from_broken_ones(tmp_path):
 
 
 def test_epochs_are_those_of_the_runs_preset_and_mixed_epochs_are_refused(tmp_path, saved_figures):
-    from dcrl.app.plots import preset_epoch_env_steps
+    from dcrl.app.plots.curves import preset_epoch_env_steps
 
     paper = RunConfig.from_preset("paper", {"schedule": {"eval_every_env_steps": 20_000}})  # tested 4x an epoch
     write_run(tmp_path / "paper-s0", paper, [0.1], every=20_000)
@@ -407,7 +395,7 @@ def test_epochs_are_those_of_the_runs_preset_and_mixed_epochs_are_refused(tmp_pa
 
 
 def test_env_step_ticks_are_short_counts():
-    from dcrl.app.plots import short_count
+    from dcrl.app.plots.figure import short_count
 
     assert [short_count(v) for v in (0, 500, 20_000, 400_000, 1_000_000, 1_500_000)] == [
         "0", "500", "20k", "400k", "1M", "1.5M"

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-import dcrl.core.config
-from dcrl.core.config import DDPGConfig, Precision, RunConfig, resolve_precision
+import dcrl.core.device
+from dcrl.core.config import DDPGConfig, RunConfig
+from dcrl.core.device import Precision, resolve_precision
 from dcrl.core.envs import task_spec
 from dcrl.core.errors import ConfigError
 from dcrl.services.learner import DDPG, TransitionBatch
@@ -20,7 +21,7 @@ torch.set_num_threads(1)
 
 PUSH = task_spec("FetchPush-v4")
 NETS = DDPGConfig(hidden_size=64, batch_size=32)
-CPU_HAS_BF16 = bool(dcrl.core.config.cpu_flags() & {"avx512_bf16", "amx_bf16"})
+CPU_HAS_BF16 = bool(dcrl.core.device.cpu_flags() & {"avx512_bf16", "amx_bf16"})
 needs_bf16 = pytest.mark.skipif(not CPU_HAS_BF16, reason="this CPU has no native bf16 (avx512_bf16 or amx_bf16)")
 
 
@@ -30,13 +31,13 @@ def random_batch(rng: np.random.Generator) -> TransitionBatch:
 
 @pytest.mark.parametrize("flags", [{"avx512_bf16"}, {"amx_bf16", "avx512f"}])
 def test_auto_is_bf16_on_a_cpu_with_bf16_instructions(monkeypatch, flags):
-    monkeypatch.setattr(dcrl.core.config, "cpu_flags", lambda: flags)
+    monkeypatch.setattr(dcrl.core.device, "cpu_flags", lambda: flags)
     assert resolve_precision(Precision.AUTO, "cpu") is Precision.BF16
     assert resolve_precision(Precision.BF16, "cpu") is Precision.BF16
 
 
 def test_auto_is_fp32_and_bf16_refused_on_a_cpu_without_them(monkeypatch):
-    monkeypatch.setattr(dcrl.core.config, "cpu_flags", lambda: {"avx2", "avx512f"})
+    monkeypatch.setattr(dcrl.core.device, "cpu_flags", lambda: {"avx2", "avx512f"})
     assert resolve_precision(Precision.AUTO, "cpu") is Precision.FP32
     assert resolve_precision(Precision.FP32, "cpu") is Precision.FP32
     with pytest.raises(ConfigError, match=r"ddpg.precision = bf16, but this CPU has neither avx512_bf16 nor amx_bf16"):
@@ -52,7 +53,7 @@ def test_tf32_is_refused_off_cuda_and_names_are_parsed():
 
 
 def test_config_json_records_the_precision_in_force(monkeypatch):
-    monkeypatch.setattr(dcrl.core.config, "cpu_flags", lambda: {"avx512_bf16"})
+    monkeypatch.setattr(dcrl.core.device, "cpu_flags", lambda: {"avx512_bf16"})
     resolved = RunConfig(ddpg=DDPGConfig(precision=Precision.AUTO), device="cpu").resolved()
     assert resolved.ddpg.precision is Precision.BF16
     assert resolved.to_dict()["ddpg"]["precision"] == "bf16"

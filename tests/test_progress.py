@@ -39,7 +39,8 @@ from dcrl.app.progress import (
     waiting_text,
 )
 from dcrl.core.config import RunConfig, shown_defaults
-from dcrl.core.runs import EpochMetrics, read_metrics
+from dcrl.core.metrics import EpochMetrics
+from dcrl.core.runs import read_metrics
 from dcrl.core.settings import declared_settings
 from dcrl.protocol import Status
 

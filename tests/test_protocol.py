@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import queue
+import re
 import socket
 import subprocess
 import sys
@@ -13,7 +15,7 @@ import textwrap
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import msgpack
 import numpy as np
@@ -39,6 +41,7 @@ from dcrl.protocol import (
     Keys,
     Limits,
     MalformedMessageError,
+    MessageKind,
     Metrics,
     MissingFieldError,
     NonFiniteValueError,
@@ -75,7 +78,9 @@ from dcrl.protocol import (
     open_session,
     weight_template,
 )
-from dcrl.protocol.codec import NAME_PATTERN, VALUE_NAME_PATTERN
+from dcrl.protocol.codec import MESSAGE_FIELDS
+from dcrl.protocol.fields import NAME_PATTERN, VALUE_NAME_PATTERN
+from dcrl.protocol.payloads import PAYLOAD_TYPES
 
 from .harness import ProcessOwner, wait_until
 
@@ -352,6 +357,61 @@ def test_wire_bytes_are_the_documented_ones() -> None:
         "kind": "stop",
         "reason": "done",
     }
+
+
+MESSAGE_TYPES = {
+    MessageKind.EPISODE: Episode,
+    MessageKind.POLICY: PolicySnapshot,
+    MessageKind.CURRICULUM: CurriculumState,
+    MessageKind.TEST_RESULT: data.TestResult,
+    MessageKind.STATUS: Status,
+    MessageKind.METRICS: Metrics,
+    MessageKind.STOP: Stop,
+    MessageKind.CREDITS: Credits,
+}
+
+
+def test_each_message_declares_exactly_the_fields_of_its_type() -> None:
+    """The wire's declarations of the messages and payloads name each field of their types, and nothing else."""
+    assert set(MESSAGE_FIELDS) == set(MessageKind) == set(MESSAGE_TYPES)
+    for kind, fields in MESSAGE_FIELDS.items():
+        assert set(fields) == {field.name for field in dataclasses.fields(MESSAGE_TYPES[kind])}, kind
+    for name, (payload_type, fields) in PAYLOAD_TYPES.items():
+        declared = {field.name for field in dataclasses.fields(payload_type)} if name != "none" else set()
+        assert set(fields) == declared, name
+    assert {payload_type for payload_type, _ in PAYLOAD_TYPES.values()} == {
+        type(None),
+        *get_args(data.CurriculumPayload),
+    }
+
+
+def readme_tables(section: str) -> list[list[list[str]]]:
+    """The markdown tables of a README section: each a list of rows, each row its cells (header and rule left out)."""
+    tables: list[list[list[str]]] = []
+    rows: list[list[str]] = []
+    for line in [*section.splitlines(), ""]:
+        if line.startswith("|"):
+            rows.append([cell.strip() for cell in line.strip("|").split("|")])
+        elif rows:
+            tables.append(rows[2:])
+            rows = []
+    return tables
+
+
+def test_the_readme_documents_exactly_the_declared_fields() -> None:
+    """Section 3 of protocol/README.md has a table of each kind's fields, in wire order, and one of the payloads."""
+    readme = (Path(__file__).parents[1] / "protocol" / "README.md").read_text()
+    messages = readme.split("\n## 3. Messages\n", 1)[1].split("\n## 4.", 1)[0]
+    documented: dict[str, list[str]] = {}
+    payloads: dict[str, list[str]] = {}
+    for section in messages.split("\n### `")[1:]:
+        kind = section.split("`", 1)[0]
+        fields_table, *others = readme_tables(section)
+        documented[kind] = [name for row in fields_table for name in re.findall(r"`(\w+)`", row[0])]
+        for row in others[0] if others else []:
+            payloads[row[0].strip("`")] = re.findall(r"`(\w+)`", row[2])
+    assert documented == {kind.value: list(fields) for kind, fields in MESSAGE_FIELDS.items()}
+    assert payloads == {name: list(fields) for name, (_, fields) in PAYLOAD_TYPES.items()}
 
 
 # ------------------------------------------------------------------------------------------------ malformed input

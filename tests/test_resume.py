@@ -13,10 +13,12 @@ import torch
 from typer.testing import CliRunner
 
 import dcrl.app.api
-from dcrl.app.cli import app, build_config
+from dcrl.app.cli import app
+from dcrl.app.cli.config_flags import build_config
 from dcrl.app.serial import SerialTrainer
 from dcrl.core.checkpoint import load_checkpoint, save_atomically
-from dcrl.core.config import Precision, RunConfig, Strategy, resolve_precision
+from dcrl.core.config import RunConfig, Strategy
+from dcrl.core.device import Precision, resolve_precision
 from dcrl.core.errors import ConfigError
 from dcrl.core.presets import preset_names, preset_settings
 from dcrl.core.runs import RunFolder, RunFolderExistsError, read_metrics, trained_serially
@@ -310,7 +312,7 @@ def test_sigterm_stops_a_serial_run_after_its_round_with_a_checkpoint_that_resum
 
 
 def test_a_run_extended_past_its_budget_goes_back_onto_the_epoch_grid(tmp_path):
-    from dcrl.core.runs import next_evaluation
+    from dcrl.core.metrics import next_evaluation
 
     assert [next_evaluation(at, 300, 1000) for at in (-1, 0, 300, 900)] == [300, 300, 600, 1000]
     assert next_evaluation(1000, 300, 1500) == 1200  # after an off-grid evaluation at the old budget
@@ -323,7 +325,7 @@ def test_a_run_extended_past_its_budget_goes_back_onto_the_epoch_grid(tmp_path):
 
 
 def test_a_metrics_row_cut_by_a_crash_mid_write_is_no_epoch_and_goes_on_resume(tmp_path):
-    from dcrl.core.runs import METRIC_COLUMNS, EpochMetrics
+    from dcrl.core.metrics import METRIC_COLUMNS, EpochMetrics
 
     config = RunConfig(env_id="FetchReach-v4", run_dir=str(tmp_path))
     folder = RunFolder(tmp_path, config, tensorboard=False)

@@ -27,7 +27,8 @@ from typer.testing import CliRunner
 
 from dcrl.app.cli import app
 from dcrl.app.launch import free_loopback_port
-from dcrl.app.security import ROUTER, Role, access_control, common_name, issue, load_ca, make_ca
+from dcrl.app.security.access import ROUTER, Role, access_control, common_name
+from dcrl.app.security.certificates import issue, load_ca, make_ca
 from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
 from dcrl.core.errors import ConfigError
 from dcrl.core.runs import read_metrics

@@ -13,7 +13,8 @@ from typer.testing import CliRunner
 from dcrl.app.cli import app
 from dcrl.app.serial import SerialTrainer
 from dcrl.core.config import RunConfig, ScheduleConfig, Strategy
-from dcrl.core.runs import METRIC_COLUMNS, read_metrics
+from dcrl.core.metrics import METRIC_COLUMNS
+from dcrl.core.runs import read_metrics
 
 
 def small_config(env_id: str = "FetchPush-v4", seed: int = 5) -> RunConfig:

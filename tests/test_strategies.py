@@ -22,7 +22,8 @@ from dcrl.core.agent.goals import (
 )
 from dcrl.core.agent.policy import Policy, weight_templates
 from dcrl.core.agent.rollout import ExplorationNoise, run_episode
-from dcrl.core.config import CherConfig, CurriculumConfig, DDPGConfig, MegaConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.core.baseline_config import CherConfig, MegaConfig
+from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.core.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
 from dcrl.core.envs import make_env, make_reward_function, place_task, task_spec
 from dcrl.core.errors import ConfigError

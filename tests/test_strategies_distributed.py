@@ -11,12 +11,10 @@ from __future__ import annotations
 
 import pytest
 
+from dcrl.core.baseline_config import HggConfig, MegaConfig, MepConfig
 from dcrl.core.config import (
     CurriculumConfig,
     DDPGConfig,
-    HggConfig,
-    MegaConfig,
-    MepConfig,
     RunConfig,
     ScheduleConfig,
     Strategy,

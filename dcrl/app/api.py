@@ -34,7 +34,7 @@ if TYPE_CHECKING:
     from dcrl.app.progress import RoundCounts
     from dcrl.app.serial import SerialTrainer
     from dcrl.core.config import RunConfig
-    from dcrl.core.runs import EpochMetrics
+    from dcrl.core.metrics import EpochMetrics
 
 log = logging.getLogger("dcrl.app.api")
 
@@ -284,7 +284,8 @@ def _train_distributed(
     config: RunConfig, path: Path, resume: bool, overwrite: bool, out: TextIO | None, interval: float
 ) -> TrainResult:
     from dcrl.app.launch import run_local
-    from dcrl.core.runs import EpochMetrics, read_metrics
+    from dcrl.core.metrics import EpochMetrics
+    from dcrl.core.runs import read_metrics
 
     with contextlib.ExitStack() as stack:
         shown = out if out is not None else stack.enter_context(open(os.devnull, "w"))

@@ -37,7 +37,7 @@ from rich.console import Console, JustifyMethod, RenderableType
 from rich.table import Table
 from rich.text import Text
 
-from dcrl.core.runs import EpochMetrics
+from dcrl.core.metrics import EpochMetrics
 
 
 @dataclass(frozen=True)

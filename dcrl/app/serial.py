@@ -30,7 +30,8 @@ from dcrl.core.config import RunConfig
 from dcrl.core.data import CurriculumState, Episode
 from dcrl.core.envs import make_env
 from dcrl.core.goal_scatter import GoalRecorder
-from dcrl.core.runs import SERIAL_CHECKPOINT, EpochMetrics, RunFolder
+from dcrl.core.metrics import EpochMetrics
+from dcrl.core.runs import SERIAL_CHECKPOINT, RunFolder
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.learner import Learner
 from dcrl.services.learner.loop import TrainingLoop

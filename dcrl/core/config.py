@@ -3,7 +3,8 @@
 Defaults hold the paper's setup (Section V.B) with one worker's schedule (the `single-worker` preset, docs/usage.md,
 "Presets"). `validate` refuses a bad value at start with a message that names it and says what is allowed;
 `from_dict` refuses unknown keys the same way, so a typo in a config file is an error, not a silently ignored
-setting.
+setting. The baselines' sections are declared in `dcrl/core/baseline_config.py`; what `device` and
+`ddpg.precision` stand for on this machine is resolved by `dcrl/core/device.py`.
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ from __future__ import annotations
 import dataclasses
 import enum
 import os
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dcrl.core.baseline_config import CherConfig, HggConfig, MegaConfig, MepConfig
+from dcrl.core.device import DEVICE_PATTERN, Precision, resolve_device, resolve_precision
 from dcrl.core.envs.tasks import TaskSpec, task_spec
 from dcrl.core.errors import ConfigError
 from dcrl.core.presets import DEFAULT_PRESET, merge_settings, preset_names, preset_settings
@@ -67,15 +69,6 @@ class Ranking(enum.StrEnum):
 
     ENTROPY = "entropy"  # Ours_E: normalized element-wise entropy, Eq. 6
     DENSITY = "density"  # Ours_D: desired-goal density, Eq. 5
-
-
-class Precision(enum.StrEnum):
-    """The number format of the learner's matrix products; weights, Adam state, normalizers and losses stay fp32."""
-
-    FP32 = "fp32"
-    BF16 = "bf16"  # autocast to bfloat16: CPUs with avx512_bf16 or AMX, GPUs of compute capability 8 and up
-    TF32 = "tf32"  # CUDA only: fp32 matmuls on TensorFloat-32 tensor cores
-    AUTO = "auto"  # bf16 where the learner's device supports it, else fp32
 
 
 class BandwidthRule(enum.StrEnum):
@@ -187,138 +180,6 @@ class CurriculumConfig:
 
 
 @dataclass(frozen=True)
-class MegaConfig:
-    """MEGA and OMEGA (spitis/mrl's defaults): the achieved-goal density, the candidates and the value cutoff."""
-
-    candidates: int = setting(
-        100, "Achieved goals an actor scores per episode (MEGA, OMEGA).", integer_at_least(1), flag="--mega-candidates"
-    )
-    published_candidates: int = setting(
-        1000,
-        "Achieved goals with their density in each curriculum message (MEGA, OMEGA).",
-        integer_at_least(1),
-        flag="--mega-published-candidates",
-    )
-    """Each episode's candidates are drawn from these; mrl draws them from its whole buffer at every episode."""
-    achieved_buffer_size: int = setting(
-        1_000_000, "Achieved goals the curriculum keeps (MEGA, OMEGA).", integer_at_least(1), flag="--mega-buffer-size"
-    )
-    kde_samples: int = setting(
-        10_000, "Achieved goals the density is fitted on (MEGA, OMEGA).", integer_at_least(1), flag="--mega-kde-samples"
-    )
-    refit_every_episodes: int = setting(
-        20, "Episodes between refits of the density (MEGA, OMEGA).", integer_at_least(1), flag="--mega-refit-every"
-    )
-    """mrl refits at every optimizer step; DCRL's refit interval (curriculum.refit_every_episodes) is its own."""
-    bandwidth: float = setting(
-        0.1, "Gaussian KDE bandwidth on z-scored goals (MEGA, OMEGA).", number_above(0), flag="--mega-bandwidth"
-    )
-    cutoff: float = setting(
-        -3.0,
-        "Initial and highest Q cutoff of reachable goals (MEGA, OMEGA).",
-        inclusive(-1000.0, 0.0),
-        flag="--mega-cutoff",
-    )
-    """Q values of the sparse 0 / -1 reward lie in [-1 / (1 - gamma), 0]."""
-    success_window: int = setting(
-        10,
-        "Episodes whose success on their own goal moves the cutoff (MEGA, OMEGA).",
-        integer_at_least(1),
-        flag="--mega-success-window",
-    )
-    omega_beta: float = setting(
-        -3.0, "OMEGA's beta of alpha = 1 / max(beta + KL, 1).", any_number("a number"), flag="--omega-beta"
-    )
-
-
-@dataclass(frozen=True)
-class HggConfig:
-    """HGG (the authors' defaults): the trajectory pool, the matching cost and the goal noise."""
-
-    pool_size: int = setting(
-        1000, "Achieved-goal trajectories HGG matches from.", integer_at_least(1), flag="--hgg-pool-size"
-    )
-    tasks_per_match: int = setting(
-        50,
-        "Tasks matched at a time; HGG matches anew after as many episodes.",
-        integer_at_least(1),
-        flag="--hgg-tasks-per-match",
-    )
-    distance_weight: float = setting(
-        3.0, "c: weight of the initial-state distance in HGG's cost.", number_at_least(0), flag="--hgg-distance-weight"
-    )
-    value_scale: float = setting(
-        5.0, "L: the value term of HGG's cost is divided by it.", number_above(0), flag="--hgg-value-scale"
-    )
-    goal_noise: float = setting(
-        0.05, "Std (metres) of the noise on a matched goal's x and y.", number_at_least(0), flag="--hgg-goal-noise"
-    )
-    min_movement: float = setting(
-        0.01,
-        "Metres the object must move for a trajectory to enter the pool.",
-        number_at_least(0),
-        flag="--hgg-min-movement",
-    )
-    distance_resets: int = setting(
-        1000, "Resets that measure the largest start-goal distance.", integer_at_least(1), flag="--hgg-distance-resets"
-    )
-
-
-@dataclass(frozen=True)
-class CherConfig:
-    """CHER (the authors' defaults): each batch is selected in groups from HER-relabeled candidates."""
-
-    candidates_per_group: int = setting(
-        128, "HER-relabeled candidates of each selection group.", integer_at_least(2), flag="--cher-candidates"
-    )
-    picks_per_group: int = setting(
-        64,
-        "Transitions selected from each group (ddpg.batch_size must be a multiple).",
-        integer_at_least(1),
-        flag="--cher-picks",
-    )
-    samples_per_pick: int = setting(
-        3,
-        "Random candidates the lazier-than-lazy greedy compares per pick.",
-        integer_at_least(1),
-        flag="--cher-samples-per-pick",
-    )
-    lambda_base: float = setting(
-        1.0001,
-        "lambda = base ^ (batches since lambda restarted) weighs proximity against diversity.",
-        number_at_least(1),
-        flag="--cher-lambda-base",
-    )
-    lambda_restart_batches: int = setting(
-        2000,
-        "Batches after which lambda restarts from 1: the authors' epoch of 50 cycles x 40 updates.",
-        integer_at_least(1),
-        flag="--cher-lambda-restart",
-    )
-
-
-@dataclass(frozen=True)
-class MepConfig:
-    """MEP (the authors' defaults): a Bayesian Gaussian mixture over trajectories ranks the replay's episodes."""
-
-    components: int = setting(
-        3, "Mixture components of the trajectory density.", integer_at_least(1), flag="--mep-components"
-    )
-    temperature: float = setting(
-        1.0, "Priority = rank ^ (1 / (temperature + 0.01)).", number_at_least(0), flag="--mep-temperature"
-    )
-    trajectories: int = setting(
-        2000, "Latest trajectories the curriculum fits the mixture on.", integer_at_least(2), flag="--mep-trajectories"
-    )
-    refit_every_episodes: int = setting(
-        1600,
-        "Episodes between fits of the mixture (one epoch of the paper).",
-        integer_at_least(1),
-        flag="--mep-refit-every",
-    )
-
-
-@dataclass(frozen=True)
 class ActorConfig:
     n_actors: int = setting(2, "Rollout actor processes of dcrl train.", integer_at_least(1))
     noise_scale: float = setting(
@@ -359,9 +220,6 @@ class ScheduleConfig:
     )
 
 
-_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
-
-
 @dataclass(frozen=True)
 class RunConfig:
     env_id: str = setting(
@@ -396,7 +254,7 @@ class RunConfig:
     device: str = setting(
         "auto",
         "Where the learner trains; actors always act on the CPU.",
-        text_of("auto, cpu, cuda (or cuda:N for GPU N)", lambda device: _DEVICE.fullmatch(device) is not None),
+        text_of("auto, cpu, cuda (or cuda:N for GPU N)", lambda device: DEVICE_PATTERN.fullmatch(device) is not None),
     )
     """auto is cuda when torch sees a GPU, else cpu; `resolved` writes the concrete device into config.json."""
 
@@ -434,7 +292,7 @@ class RunConfig:
         if threads is None:
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
             threads = max(1, cores - self.actor.n_actors) if actors_share_machine else cores
-        device = _resolve_device(self.device)
+        device = resolve_device(self.device)
         return dataclasses.replace(
             self,
             ddpg=dataclasses.replace(self.ddpg, precision=resolve_precision(self.ddpg.precision, device)),
@@ -445,7 +303,7 @@ class RunConfig:
 
     def check_device(self) -> None:
         """Refuse a CUDA device that this machine lacks; only where the learner runs (actors never need one)."""
-        device = _resolve_device(self.device)
+        device = resolve_device(self.device)
         if device.startswith("cuda"):
             import torch
 
@@ -498,69 +356,6 @@ class RunConfig:
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
         """A config from config.json's layout; unknown keys and values their declarations refuse are errors."""
         return from_plain(cls, data)
-
-
-def _resolve_device(device: str) -> str:
-    """The device that `auto` stands for on this machine (cuda when torch sees a GPU, else cpu); others as given."""
-    if device != "auto":
-        return device
-    import torch  # here, not at the top: the launcher and the config tools need no torch until a learner does
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def resolve_precision(precision: Precision, device: str) -> Precision:
-    """The precision `precision` stands for on `device` of this machine; one the device lacks is a ConfigError.
-
-    `auto` is bf16 where the device computes it natively, else fp32: a CPU without bf16 instructions would emulate
-    it, slower than fp32.
-    """
-    precision = Precision(precision)
-    if precision is Precision.FP32:
-        return precision
-    on_cuda = device.startswith("cuda")
-    if precision is Precision.TF32:
-        if not on_cuda:
-            raise ConfigError(
-                f"ddpg.precision = tf32 on device {device}; allowed there: fp32, bf16, auto (tf32 is CUDA's)"
-            )
-        return precision
-    supported, where = _bf16_support(device)
-    if precision is Precision.AUTO:
-        return Precision.BF16 if supported else Precision.FP32
-    if not supported:
-        raise ConfigError(f"ddpg.precision = bf16, but {where}; allowed here: fp32 or auto")
-    return precision
-
-
-def _bf16_support(device: str) -> tuple[bool, str]:
-    """Whether `device` computes bf16 matmuls natively, and where not, why not in words."""
-    import torch
-
-    if device.startswith("cuda"):
-        index = int(device.partition(":")[2] or 0)
-        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
-            return False, f"torch sees no GPU {device}"
-        major, minor = torch.cuda.get_device_capability(index)
-        if major < 8:
-            return False, f"{device} has compute capability {major}.{minor}, bf16 needs 8.0 or more"
-        return True, ""
-    flags = cpu_flags()
-    if flags & {"avx512_bf16", "amx_bf16"}:
-        return True, ""
-    return False, "this CPU has neither avx512_bf16 nor amx_bf16 (/proc/cpuinfo flags)"
-
-
-def cpu_flags() -> set[str]:
-    """The CPU's feature flags from /proc/cpuinfo (Linux x86); empty where there is no such file."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return set(line.partition(":")[2].split())
-    return set()
 
 
 def shown_defaults() -> dict[str, str]:

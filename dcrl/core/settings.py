@@ -3,8 +3,8 @@
 A setting is a field of one of `RunConfig`'s frozen dataclasses, declared with `setting(default, help, allowed)`:
 its default, one line of help and an `Allowed` (the values it admits, in words and as a test). From that one
 declaration come the check of a value (`check_setting`), the parsing of a config file's plain value (`Allowed.parse`),
-the command-line flag of every command that takes a config (dcrl/app/cli.py) and the settings table of docs/settings.md
-(`settings_table`).
+the command-line flag of every command that takes a config (dcrl/app/cli/config_flags.py) and the settings table of
+docs/settings.md (`settings_table`).
 
 Why not pydantic (installed, and it would validate well): the section dataclasses are built, copied with
 `dataclasses.replace` and only then validated all over the code and the tests (an actor host may read a learner's

@@ -31,8 +31,9 @@ import torch
 
 from dcrl.core.agent.networks import MAX_ACTION, Actor, Critic, init_weights, weights_to_numpy
 from dcrl.core.agent.normalizer import RunningNormalizer
-from dcrl.core.config import DDPGConfig, Precision, resolve_precision
+from dcrl.core.config import DDPGConfig
 from dcrl.core.data import Episode, PolicySnapshot
+from dcrl.core.device import Precision, resolve_precision
 from dcrl.core.envs import TaskSpec
 
 from .sampling import TransitionBatch, her_future_goals

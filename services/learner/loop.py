@@ -27,7 +27,8 @@ from dcrl.core.checkpoint import save_atomically
 from dcrl.core.config import RunConfig
 from dcrl.core.data import Episode
 from dcrl.core.envs import make_env, make_reward_function
-from dcrl.core.runs import EpochMetrics, EpochTally, RunFolder, UpdateWindowTally, next_evaluation
+from dcrl.core.metrics import EpochMetrics, EpochTally, UpdateWindowTally, next_evaluation
+from dcrl.core.runs import RunFolder
 from dcrl.core.seeding import evaluation_env_seed, evaluation_rng
 
 from .learner import Learner

@@ -21,7 +21,8 @@ import torch
 from dcrl.core.agent.policy import Policy
 from dcrl.core.config import RunConfig
 from dcrl.core.data import CurriculumState, PolicySnapshot, TestResult
-from dcrl.core.runs import LEARNER_CHECKPOINT, EpochMetrics, RunFolder
+from dcrl.core.metrics import EpochMetrics
+from dcrl.core.runs import LEARNER_CHECKPOINT, RunFolder
 from dcrl.protocol import (
     CURRICULUM_QOS,
     METRICS_QOS,

@@ -34,7 +34,9 @@ requeued, and the requeued job resumes it).
 
 The modules, each importing only those above it:
 
-- `grid`: the grid file, validated whole (`load_grid`, `Grid`, `GridRun`, `FigureSpec`, `figure_runs`).
+- `grid`: a grid as validated (`Grid`, `GridRun`, `FigureSpec`, `figure_runs`).
+- `grid_values`: the checks of a grid file's values, each naming the key and what is allowed.
+- `grid_file`: the grid file, read and validated whole (`load_grid`).
 - `folders`: what a run folder says (`read_progress`, `is_finished`), what the queue does with it (`decide`,
   `train_command`) and how an attempt ended (`outcome_of`); the enums `Action`, `Outcome`, `Executor`.
 - `state`: the run locks (`RunLock`, `run_holder`, `lock_path`) and the state file (`StateFile`, `StateRecord`).
@@ -45,10 +47,10 @@ The modules, each importing only those above it:
 - `figures`: the grid's [[figures]]: curves, the wall-time table, the goals (`DRAWERS`).
 - `cli`: the commands `dcrl experiment run`, `status` and `figures` (`experiment_app`).
 
-Only what other packages use is exported here: `experiment_app` (mounted by dcrl/app/cli.py) and `load_grid`.
+Only what other packages use is exported here: `experiment_app` (mounted by dcrl/app/cli/__init__.py) and `load_grid`.
 """
 
 from dcrl.app.experiment.cli import experiment_app
-from dcrl.app.experiment.grid import load_grid
+from dcrl.app.experiment.grid_file import load_grid
 
 __all__ = ["experiment_app", "load_grid"]

@@ -11,7 +11,8 @@ import typer
 from dcrl.app.experiment.attempt import Skipped, Ticket
 from dcrl.app.experiment.figures import DRAWERS, FigureError
 from dcrl.app.experiment.folders import Action, Decision, Executor, train_command
-from dcrl.app.experiment.grid import Grid, load_grid
+from dcrl.app.experiment.grid import Grid
+from dcrl.app.experiment.grid_file import load_grid
 from dcrl.app.experiment.queue import (
     plan,
     print_summary,

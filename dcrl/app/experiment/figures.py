@@ -12,7 +12,7 @@ from dcrl.app.experiment.folders import read_progress
 from dcrl.app.experiment.grid import FigureKind, FigureSpec, Grid, GridRun, XAxis, figure_methods, figure_runs
 
 if TYPE_CHECKING:
-    from dcrl.app.plots import Run
+    from dcrl.app.plots.grouping import Run
 
 
 class FigureError(ValueError):
@@ -21,7 +21,7 @@ class FigureError(ValueError):
 
 def _read_runs(runs: Sequence[GridRun]) -> tuple[dict[str, Run], list[GridRun]]:
     """The runs with at least one epoch, by name, and those without (not started, or no finished epoch yet)."""
-    from dcrl.app.plots import EmptyRunError, read_run
+    from dcrl.app.plots.grouping import EmptyRunError, read_run
 
     read: dict[str, Run] = {}
     empty: list[GridRun] = []
@@ -38,7 +38,8 @@ def _read_runs(runs: Sequence[GridRun]) -> tuple[dict[str, Run], list[GridRun]]:
 
 def draw_curves_figure(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[list[Path], list[str]]:
     """A curves figure: a panel per task, a curve per method (mean +- s.e. over seeds); files written, notes."""
-    from dcrl.app.plots import describe, draw_curves, labelled_curves, preset_epoch_env_steps, save_figure
+    from dcrl.app.plots.curves import describe, labelled_curves, preset_epoch_env_steps
+    from dcrl.app.plots.figure import draw_curves, save_figure
 
     selected = figure_runs(grid, spec)
     read, empty = _read_runs(selected)
@@ -178,7 +179,7 @@ def draw_wall_time(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[list[Pa
 
 def draw_goals(grid: Grid, spec: FigureSpec, out_dir: Path) -> tuple[list[Path], list[str]]:
     """Fig. 6: the goals of each strategy's run of one task and seed at some epochs, by dcrl.core.goal_scatter."""
-    from dcrl.app.plots import save_figure
+    from dcrl.app.plots.figure import save_figure
     from dcrl.core import goal_scatter
 
     run_dirs = {}
