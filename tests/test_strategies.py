@@ -27,6 +27,7 @@ from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConf
 from dcrl.core.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
 from dcrl.core.envs import make_env, make_reward_function, place_task, task_spec
 from dcrl.core.errors import ConfigError
+from dcrl.core.strategies import STRATEGY_PARTS, GoalSource, strategy_parts
 from dcrl.protocol import WeightMismatchError, decode_curriculum, decode_policy, encode_curriculum, encode_policy
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.learner import Learner
@@ -124,6 +125,17 @@ def test_each_strategy_gets_its_rollout_goal_selector() -> None:
     assert set(expected) == set(Strategy)
     for strategy, selector in expected.items():
         assert type(make_goal_selector(config_of(strategy))) is selector
+
+
+def test_the_strategy_table_has_every_strategy_and_the_critic_goes_where_goals_are_valued() -> None:
+    assert set(STRATEGY_PARTS) == set(Strategy)
+    for strategy, parts in STRATEGY_PARTS.items():
+        valued = parts.goals in (
+            GoalSource.RAREST_REACHABLE,
+            GoalSource.RAREST_REACHABLE_OR_TASK,
+            GoalSource.MATCHED_TASK,
+        )
+        assert parts.needs_critic is valued, strategy
 
 
 def test_mega_pursues_the_rarest_candidate_the_critic_still_values() -> None:
@@ -331,6 +343,7 @@ def test_every_strategy_publishes_its_payload_and_it_survives_the_wire(strategy:
         Strategy.MEP: TrajectoryDensity,
     }[strategy]
     assert type(state.payload) is payload_type
+    assert (strategy_parts(strategy).payload or type(None)) is payload_type  # the strategy table says so too
     received = decode_curriculum(encode_curriculum(state), PUSH)
     assert type(received.payload) is payload_type and received.version == state.version
     if strategy in (Strategy.MEGA, Strategy.OMEGA, Strategy.HGG, Strategy.DCRL, Strategy.MEP):

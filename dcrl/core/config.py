@@ -58,11 +58,6 @@ class Strategy(enum.StrEnum):
     CHER = "cher"  # Fang et al. 2019: replay batches selected for diversity and proximity
     MEP = "mep"  # Zhao et al. 2019: replay episodes prioritized by the rarity of their trajectory
 
-    @property
-    def values_goals(self) -> bool:
-        """Whether the strategy needs the critic where goals are chosen (the policy message then carries it)."""
-        return self in (Strategy.MEGA, Strategy.OMEGA, Strategy.HGG)
-
 
 class Ranking(enum.StrEnum):
     """How B_ag u B_aug is ranked for exploration goals (Section IV.B)."""

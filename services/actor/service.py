@@ -24,6 +24,7 @@ from dcrl.core.agent.goals import make_goal_selector
 from dcrl.core.agent.policy import Policy, weight_templates
 from dcrl.core.agent.rollout import ExplorationNoise, run_episode
 from dcrl.core.config import RunConfig
+from dcrl.core.strategies import strategy_parts
 from dcrl.core.data import CurriculumState, PolicySnapshot
 from dcrl.core.envs import make_env
 from dcrl.protocol import (
@@ -133,7 +134,7 @@ class ActorService:
         self.reset_seed: int | None = seeding.actor_env_seed(config.seed, actor_id)
         self.noise = ExplorationNoise.from_config(config.actor)
         self.template, self.critic_template = weight_templates(
-            self.task, config.ddpg, config.curriculum.strategy.values_goals
+            self.task, config.ddpg, strategy_parts(config.curriculum.strategy).needs_critic
         )
         self.goal_selector = make_goal_selector(config)
         self.weights = runtime.latest_slot()

@@ -37,6 +37,7 @@ from dcrl.core.data import (
 )
 from dcrl.core.goal_scatter import GoalRecorder, load_renderer
 from dcrl.core.runs import CURRICULUM_CHECKPOINT
+from dcrl.core.strategies import strategy_parts
 from dcrl.protocol import CURRICULUM_QOS, decode_episode, decode_policy, decode_test_result, encode_curriculum
 from dcrl.services.runtime import Inbox, KeyedInbox, ServiceRuntime
 
@@ -134,7 +135,7 @@ class CurriculumService:
         self.runtime.subscribe(keys.all_episodes, self.episodes.callback)
         self.runtime.subscribe(keys.test_results, self.test_results.callback)
         self.runtime.serve_latest(keys.latest_curriculum, lambda: self.payload)
-        if self.config.curriculum.strategy.values_goals:
+        if strategy_parts(self.config.curriculum.strategy).needs_critic:
             # HGG values its pool's trajectories with the learner's critic: the latest policy is all it needs.
             self.runtime.subscribe(keys.policy, self.policies.callback)
         self.publish_if_changed()

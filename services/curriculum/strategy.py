@@ -16,6 +16,7 @@ from dcrl.core.checkpoint import array_to_tensor, tensor_to_array
 from dcrl.core.config import CurriculumConfig, RunConfig, Strategy
 from dcrl.core.data import CurriculumState, DensityGoals, Episode
 from dcrl.core.envs import TaskSpec
+from dcrl.core.strategies import CurriculumSide, strategy_parts
 
 from .baselines import MatchingCurriculum, RarestGoalCurriculum, TrajectoryRarityCurriculum, check_strategy
 from .buffers import GoalBuffer
@@ -254,16 +255,14 @@ class NoCurriculum:
 
 def make_goal_strategy(config: RunConfig) -> GoalStrategy:
     """The strategy `config.curriculum.strategy` names, for `config.task`, seeded with `config.seed`."""
-    match config.curriculum.strategy:
-        case Strategy.DCRL:
+    match strategy_parts(config.curriculum.strategy).curriculum:
+        case CurriculumSide.DENSITY:
             return DensityCurriculum(config.curriculum, config.task, config.alpha, config.seed)
-        case Strategy.HER | Strategy.CHER:
+        case CurriculumSide.NONE:
             return NoCurriculum(config.task, config.curriculum.strategy)
-        case Strategy.MEGA | Strategy.OMEGA:
+        case CurriculumSide.RAREST_GOALS:
             return RarestGoalCurriculum(config)
-        case Strategy.HGG:
+        case CurriculumSide.TASK_MATCHING:
             return MatchingCurriculum(config)
-        case Strategy.MEP:
+        case CurriculumSide.TRAJECTORY_RARITY:
             return TrajectoryRarityCurriculum(config)
-        case other:
-            raise ValueError(f"unknown strategy {other!r}; allowed: {', '.join(s.value for s in Strategy)}")

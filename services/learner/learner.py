@@ -16,9 +16,10 @@ import torch
 
 from dcrl.core import seeding
 from dcrl.core.checkpoint import arrays_to_tensors, load_checkpoint, save_atomically, tensors_to_arrays
-from dcrl.core.config import RunConfig, Strategy
+from dcrl.core.config import RunConfig
 from dcrl.core.data import CurriculumState, DensityGoals, Episode, PolicySnapshot, TrajectoryDensity
 from dcrl.core.envs import RewardFunction
+from dcrl.core.strategies import ReplayHook, strategy_parts
 from dcrl.core.trajectories import trajectory_features
 
 from .cher import CherParameters
@@ -59,16 +60,19 @@ class Learner:
         # Transition augmentation is part of the curriculum: plain HER runs never use it, and its ablation switch
         # turns it off (Section V, "w/o TA").
         curriculum = self.config.curriculum
-        self.transition_augmentation = curriculum.strategy is Strategy.DCRL and curriculum.transition_augmentation
+        replay = strategy_parts(curriculum.strategy).replay
+        self.transition_augmentation = (
+            replay is ReplayHook.TRANSITION_AUGMENTATION and curriculum.transition_augmentation
+        )
         # The learner's two extension points besides transition augmentation: which episodes transitions are drawn
         # from (MEP's priorities) and which drawn transitions a batch keeps (CHER's selection).
         self.priorities = (
             EpisodePriorities(self.buffer.capacity_episodes, self.config.mep.temperature)
-            if curriculum.strategy is Strategy.MEP
+            if replay is ReplayHook.EPISODE_PRIORITIES
             else None
         )
         cher = self.config.cher
-        self.selection = CherParameters.from_config(cher) if curriculum.strategy is Strategy.CHER else None
+        self.selection = CherParameters.from_config(cher) if replay is ReplayHook.BATCH_SELECTION else None
         self.batches_sampled = 0  # since the run began: CHER's lambda schedule follows it
         self.samples_drawn = 0
         self.snapshots_taken = 0
@@ -194,7 +198,9 @@ class Learner:
     def snapshot(self) -> PolicySnapshot:
         """The current policy; its version is the number of snapshots taken so far, this one included (1, 2, ...)."""
         self.snapshots_taken += 1
-        return self.ddpg.snapshot(self.snapshots_taken, with_critic=self.config.curriculum.strategy.values_goals)
+        return self.ddpg.snapshot(
+            self.snapshots_taken, with_critic=strategy_parts(self.config.curriculum.strategy).needs_critic
+        )
 
     def state_dict(self, include_replay: bool = True) -> dict[str, Any]:
         """Everything needed to resume, as tensors and plain values (loadable with torch.load(weights_only=True))."""

@@ -20,8 +20,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from dcrl.core.config import RunConfig, Strategy
+from dcrl.core.config import RunConfig
 from dcrl.core.data import CurriculumState, DensityGoals, GoalCandidates, MatchedTasks
+from dcrl.core.strategies import GoalSource, strategy_parts
 
 from .mega import choose_mega_goal, choose_omega_goal
 
@@ -185,14 +186,14 @@ class MatchedTaskGoals:
 
 def make_goal_selector(config: RunConfig) -> GoalSelector:
     """The rollout goal selector of `config.curriculum.strategy`."""
-    match config.curriculum.strategy:
-        case Strategy.DCRL:
+    match strategy_parts(config.curriculum.strategy).goals:
+        case GoalSource.EXPLORATION_GOALS:
             return ExplorationGoals()
-        case Strategy.MEGA:
+        case GoalSource.RAREST_REACHABLE:
             return RarestReachableGoals(config.mega.candidates, mix_desired_goal=False)
-        case Strategy.OMEGA:
+        case GoalSource.RAREST_REACHABLE_OR_TASK:
             return RarestReachableGoals(config.mega.candidates, mix_desired_goal=True)
-        case Strategy.HGG:
+        case GoalSource.MATCHED_TASK:
             return MatchedTaskGoals(config.hgg.goal_noise)
-        case _:
+        case GoalSource.TASK:
             return TaskGoals()
