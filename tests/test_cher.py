@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dcrl.core.baseline_config import CherConfig
+from dcrl.core.strategy_config import CherConfig
 from dcrl.services.learner.cher import (
     CherParameters,
     cher_lambda,

@@ -10,10 +10,10 @@ import torch
 
 from dcrl.core.agent import Policy, RunningNormalizer
 from dcrl.core.agent.policy import weight_templates
-from dcrl.core.baseline_config import CherConfig
 from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.core.data import Episode
 from dcrl.core.envs import make_reward_function, task_spec
+from dcrl.core.strategy_config import CherConfig
 from dcrl.protocol import InvalidArrayError, decode_policy, encode_policy
 from dcrl.services.learner import (
     DDPG,

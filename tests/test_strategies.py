@@ -22,12 +22,12 @@ from dcrl.core.agent.goals import (
 )
 from dcrl.core.agent.policy import Policy, weight_templates
 from dcrl.core.agent.rollout import ExplorationNoise, run_episode
-from dcrl.core.baseline_config import CherConfig, MegaConfig
 from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.core.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
 from dcrl.core.envs import make_env, make_reward_function, place_task, task_spec
 from dcrl.core.errors import ConfigError
 from dcrl.core.strategies import STRATEGY_PARTS, GoalSource, strategy_parts
+from dcrl.core.strategy_config import CherConfig, MegaConfig
 from dcrl.protocol import WeightMismatchError, decode_curriculum, decode_policy, encode_curriculum, encode_policy
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.learner import Learner
@@ -356,7 +356,7 @@ def test_every_strategy_publishes_its_payload_and_it_survives_the_wire(strategy:
 
 def test_mep_keeps_its_last_mixture_when_the_fit_fails(monkeypatch) -> None:
     """scikit-learn raises when a component's covariance is ill-defined (degenerate trajectories); the run goes on."""
-    from dcrl.services.curriculum import baselines
+    from dcrl.services.curriculum import other_strategies
 
     def failing_fit(features: np.ndarray, n_components: int, *, seed: int) -> None:
         raise np.linalg.LinAlgError("5-th leading minor of the array is not positive definite")
@@ -364,7 +364,7 @@ def test_mep_keeps_its_last_mixture_when_the_fit_fails(monkeypatch) -> None:
     config = config_of(Strategy.MEP)
     config = dataclasses.replace(config, mep=dataclasses.replace(config.mep, refit_every_episodes=6, trajectories=10))
     curriculum = make_goal_strategy(config.resolved())
-    monkeypatch.setattr(baselines, "fit_trajectory_mixture", failing_fit)
+    monkeypatch.setattr(other_strategies, "fit_trajectory_mixture", failing_fit)
     rng = np.random.default_rng(5)
     for _ in range(12):
         curriculum.observe_episode(push_episode(rng))

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import pytest
 
-from dcrl.core.baseline_config import HggConfig, MegaConfig, MepConfig
 from dcrl.core.config import (
     CurriculumConfig,
     DDPGConfig,
@@ -19,6 +18,7 @@ from dcrl.core.config import (
     ScheduleConfig,
     Strategy,
 )
+from dcrl.core.strategy_config import HggConfig, MegaConfig, MepConfig
 
 from .harness import Monitor, Services
 

@@ -3,7 +3,7 @@
 Defaults hold the paper's setup (Section V.B) with one worker's schedule (the `single-worker` preset, docs/usage.md,
 "Presets"). `validate` refuses a bad value at start with a message that names it and says what is allowed;
 `from_dict` refuses unknown keys the same way, so a typo in a config file is an error, not a silently ignored
-setting. The baselines' sections are declared in `dcrl/core/baseline_config.py`; what `device` and
+setting. The baselines' sections are declared in `dcrl/core/strategy_config.py`; what `device` and
 `ddpg.precision` stand for on this machine is resolved by `dcrl/core/device.py`.
 """
 
@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dcrl.core.baseline_config import CherConfig, HggConfig, MegaConfig, MepConfig
 from dcrl.core.device import DEVICE_PATTERN, Precision, resolve_device, resolve_precision
 from dcrl.core.envs.tasks import TaskSpec, task_spec
 from dcrl.core.errors import ConfigError
@@ -41,6 +40,7 @@ from dcrl.core.settings import (
     text_of,
     to_plain,
 )
+from dcrl.core.strategy_config import CherConfig, HggConfig, MegaConfig, MepConfig
 
 
 class Strategy(enum.StrEnum):

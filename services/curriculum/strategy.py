@@ -18,9 +18,9 @@ from dcrl.core.data import CurriculumState, DensityGoals, Episode
 from dcrl.core.envs import TaskSpec
 from dcrl.core.strategies import CurriculumSide, strategy_parts
 
-from .baselines import MatchingCurriculum, RarestGoalCurriculum, TrajectoryRarityCurriculum, check_strategy
 from .buffers import GoalBuffer
 from .density import GoalDensityModel
+from .other_strategies import MatchingCurriculum, RarestGoalCurriculum, TrajectoryRarityCurriculum, check_strategy
 from .selection import (
     achieved_goal_sample_probability,
     augment_goals,

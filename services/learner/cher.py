@@ -57,7 +57,7 @@ from typing import overload
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from dcrl.core.baseline_config import CherConfig
+from dcrl.core.strategy_config import CherConfig
 
 
 @overload
