@@ -101,7 +101,7 @@ class Progress:
         self.last_line, self.last_steps, self.last_episodes, self.last_updates = now, steps, episodes, updates
         total = int(counters.get("total_env_steps", 0.0))
         self.env_step_rate.add(now, steps)
-        # A learner status without its budget (an older learner) has no time left to tell.
+        # A status without a budget (total 0) has no time left to tell.
         eta = eta_seconds(int(steps), total, self.env_step_rate.rate()) if total > 0 else None
         # No curriculum reporting its epsilon (one restarting loads its checkpoint first) shows "-", not a made-up 0.
         epsilon = [s for s in self.of("curriculum") if "epsilon" in s.counters]

@@ -76,8 +76,7 @@ def snapshot_from_state(state: dict[str, Any]) -> PolicySnapshot:
     return PolicySnapshot(
         version=int(state["version"]),
         actor_weights={name: tensor_to_array(value) for name, value in state["actor_weights"].items()},
-        # Checkpoints written before strategies valued goals have no critic here: none was sent then either.
-        critic_weights={name: tensor_to_array(value) for name, value in state.get("critic_weights", {}).items()},
+        critic_weights={name: tensor_to_array(value) for name, value in state["critic_weights"].items()},
         observation_stats=NormalizerStats(*(tensor_to_array(t) for t in state["observation_stats"])),
         goal_stats=NormalizerStats(*(tensor_to_array(t) for t in state["goal_stats"])),
     )

@@ -124,7 +124,9 @@ class ReplayConfig:
 @dataclass(frozen=True)
 class CurriculumConfig:
     strategy: Strategy = setting(
-        Strategy.DCRL, "dcrl: the paper's curriculum; her: none; or a baseline (docs/strategies.md).", one_of(Strategy)
+        Strategy.DCRL,
+        "dcrl: the paper's curriculum; her: DDPG + HER alone; cher, mep, hgg, omega, mega: the paper's baselines.",
+        one_of(Strategy),
     )
     ranking: Ranking = setting(Ranking.ENTROPY, "entropy (Ours_E, Eq. 6) or density (Ours_D, Eq. 5).", one_of(Ranking))
     alpha: float | None = setting(

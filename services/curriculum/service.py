@@ -119,9 +119,8 @@ class CurriculumService:
         state = load_checkpoint(self.checkpoint)
         self.strategy.load_state_dict(state["strategy"])
         self.episodes_seen = int(state["episodes_seen"])
-        # Written at a close before this count was kept: an epoch had just closed.
-        self.episodes_since_close = int(state.get("episodes_since_close", 0))
-        # Checkpoints written before goal views, or by a service without a run folder, have none.
+        self.episodes_since_close = int(state["episodes_since_close"])
+        # A service without a run folder keeps no goal views, so its checkpoint holds none.
         if self.goal_recorder is not None and "goal_recorder" in state:
             self.goal_recorder.load_state_dict(state["goal_recorder"])
             ends = self.goal_recorder.epoch_ends

@@ -27,10 +27,12 @@ from dcrl.core.errors import ConfigError
 
 experiment_app = typer.Typer(
     no_args_is_help=True,
-    help="A grid of runs from a TOML file (docs/experiments.md): run it as a resumable queue, follow it, draw it.",
+    help="A grid of runs from a TOML file: run it as a resumable queue, follow it, draw it.",
 )
 
-GridArgument = Annotated[Path, typer.Argument(help="The grid file (TOML; docs/experiments.md).")]
+GridArgument = Annotated[
+    Path, typer.Argument(help="The grid file (TOML: tasks, strategies, seeds, settings and variants).")
+]
 OnlyOption = Annotated[
     list[str] | None, typer.Option("--only", help="Only the runs whose name matches this glob; repeat for more.")
 ]
