@@ -10,6 +10,11 @@
 # The run folder (metrics.csv, TensorBoard events, checkpoints) lands in the named volume `runs`, at /runs/compose:
 # docker creates it owned by the image's user, so the learner can write it on any host. Copy it out with
 #   docker compose cp learner:/runs/compose ./runs/compose
+# The task and the schedule: DCRL_ENV (default FetchPush-v4) and DCRL_PRESET (default paper), the same for every
+# service, e.g. `DCRL_ENV=FetchReach-v4 DCRL_PRESET=single-worker docker compose up`.
+# A host that cannot pull the eclipse/zenoh image runs `dcrl router` in its place with the same secured config:
+#   docker compose -f compose.yaml -f compose.local.yaml up --scale actor=4
+# scripts/compose-check.sh builds the image, runs all of it on one host and checks it (benchmarks/results/compose_check/).
 # The eclipse/zenoh image is pinned to the eclipse-zenoh version in pyproject.toml (1.10.2): keep them equal.
 
 x-dcrl: &dcrl
@@ -35,8 +40,9 @@ services:
   curriculum:
     <<: *dcrl
     # --continue: a container restarted after a crash (restart: on-failure) resumes from the run's checkpoint.
-    command: ["curriculum", "--env", "FetchPush-v4", "--seed", "0", "--run", "compose",
-              "--zenoh-config", "/run/secrets/curriculum.json5", "--run-dir", "/runs/compose", "--continue"]
+    command: ["curriculum", "--env", "${DCRL_ENV:-FetchPush-v4}", "--preset", "${DCRL_PRESET:-paper}",
+              "--seed", "0", "--run", "compose", "--zenoh-config", "/run/secrets/curriculum.json5",
+              "--run-dir", "/runs/compose", "--continue"]
     volumes: ["runs:/runs"]
     secrets:
       - {source: ca_pem, target: ca.pem}
@@ -46,8 +52,9 @@ services:
 
   learner:
     <<: *dcrl
-    command: ["learner", "--env", "FetchPush-v4", "--seed", "0", "--run", "compose",
-              "--zenoh-config", "/run/secrets/learner.json5", "--run-dir", "/runs/compose", "--continue"]
+    command: ["learner", "--env", "${DCRL_ENV:-FetchPush-v4}", "--preset", "${DCRL_PRESET:-paper}",
+              "--seed", "0", "--run", "compose", "--zenoh-config", "/run/secrets/learner.json5",
+              "--run-dir", "/runs/compose", "--continue"]
     volumes: ["runs:/runs"]
     secrets:
       - {source: ca_pem, target: ca.pem}
@@ -59,8 +66,8 @@ services:
     <<: *dcrl
     # One rollout process per container; `--scale actor=N` adds more. Without --first-id each picks a random id,
     # which also seeds it differently. Every actor has the one actor identity.
-    command: ["actor", "--n", "1", "--env", "FetchPush-v4", "--seed", "0", "--run", "compose",
-              "--zenoh-config", "/run/secrets/actor.json5"]
+    command: ["actor", "--n", "1", "--env", "${DCRL_ENV:-FetchPush-v4}", "--preset", "${DCRL_PRESET:-paper}",
+              "--seed", "0", "--run", "compose", "--zenoh-config", "/run/secrets/actor.json5"]
     deploy:
       replicas: 2
     secrets:

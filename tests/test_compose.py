@@ -1,7 +1,9 @@
-"""compose.yaml cannot run here (no docker engine): parse it and check every command against the real CLI, and the
-secured setup against the files `dcrl secure init` writes."""
+"""compose.yaml needs a docker engine (scripts/compose-check.sh runs it for real): here it is parsed, every command
+checked against the real CLI, and the secured setup against the files `dcrl secure init` writes. The same for
+compose.local.yaml, the override that runs `dcrl router` where the eclipse/zenoh image cannot be pulled."""
 
 import json
+import re
 import shlex
 from importlib.metadata import version
 from pathlib import Path
@@ -16,14 +18,29 @@ from dcrl.app.security.access import ROUTER
 from dcrl.app.security.folder import Files
 
 COMPOSE = Path(__file__).resolve().parent.parent / "compose.yaml"
+LOCAL = COMPOSE.parent / "compose.local.yaml"
+VARIABLE = re.compile(r"\$\{(\w+):-([^}]*)\}")
+"""compose's `${NAME:-default}`: the only form of variable compose.yaml uses."""
 ROLES = {"curriculum": "curriculum", "learner": "learner", "actor": "actor"}
 """compose service -> its role in the secured run."""
 MOUNT = "/run/secrets"  # where compose mounts a service's secrets
 
 
+def interpolate(text: str, environment: dict[str, str] | None = None) -> str:
+    """What compose makes of `text` with `environment` (none set: every default)."""
+    environment = environment or {}
+    assert "$" not in VARIABLE.sub("", text), "only ${NAME:-default} variables"
+    return VARIABLE.sub(lambda match: environment.get(match[1], match[2]), text)
+
+
 @pytest.fixture(scope="module")
 def compose():
-    return yaml.safe_load(COMPOSE.read_text())
+    return yaml.safe_load(interpolate(COMPOSE.read_text()))
+
+
+@pytest.fixture(scope="module")
+def local():
+    return yaml.safe_load(LOCAL.read_text())
 
 
 def flag(command, name):
@@ -105,15 +122,29 @@ def test_the_documented_init_writes_what_compose_mounts(compose, secrets):
             assert Path(path).parent == Path(MOUNT) and Path(path).name in targets, (name, path)
 
 
-def test_every_command_is_a_valid_dcrl_invocation(compose):
+def parses(name, arguments):
+    """`dcrl ARGUMENTS` parses as the command `name`: every option's name, type and range, without running it."""
     group = typer.main.get_command(app)
+    with group.make_context("dcrl", list(arguments), resilient_parsing=False) as context:
+        command_name, command, rest = group.resolve_command(context, list(arguments))
+        assert command_name == name
+        command.make_context(command_name, rest, parent=context)
+
+
+def test_every_command_is_a_valid_dcrl_invocation(compose):
     for name in ROLES:
-        arguments = compose["services"][name]["command"]
-        with group.make_context("dcrl", list(arguments), resilient_parsing=False) as context:
-            command_name, command, rest = group.resolve_command(context, list(arguments))
-            assert command_name == name
-            # Parsing checks every option's name, type and range without running the service.
-            command.make_context(command_name, rest, parent=context)
+        parses(name, compose["services"][name]["command"])
+
+
+def test_the_task_and_schedule_default_to_fetchpush_and_the_paper_and_can_be_chosen():
+    """DCRL_ENV and DCRL_PRESET choose them for every service at once; unset, compose.yaml runs what it always ran."""
+    text = COMPOSE.read_text()
+    assert dict(VARIABLE.findall(text)) == {"DCRL_ENV": "FetchPush-v4", "DCRL_PRESET": "paper"}
+    chosen = yaml.safe_load(interpolate(text, {"DCRL_ENV": "FetchReach-v4", "DCRL_PRESET": "single-worker"}))
+    for name in ROLES:
+        command = chosen["services"][name]["command"]
+        assert (flag(command, "--env"), flag(command, "--preset")) == ("FetchReach-v4", "single-worker")
+        parses(name, command)
 
 
 def test_a_bad_command_would_be_caught():
@@ -127,7 +158,7 @@ def test_a_bad_command_would_be_caught():
 
 def test_services_agree_on_task_seed_and_run(compose):
     commands = [compose["services"][name]["command"] for name in ROLES]
-    for name in ("--env", "--seed", "--run"):
+    for name in ("--env", "--preset", "--seed", "--run"):
         assert len({flag(command, name) for command in commands}) == 1
 
 
@@ -143,9 +174,14 @@ def test_the_run_folder_is_a_named_volume_the_image_user_can_write(compose):
 
 def test_the_image_is_pinned_and_its_build_context_is_small():
     dockerfile = (COMPOSE.parent / "Dockerfile").read_text()
-    base = next(line.split()[1] for line in dockerfile.splitlines() if line.startswith("FROM "))
+    arguments = dict(line.removeprefix("ARG ").split("=", 1) for line in dockerfile.splitlines()
+                     if line.startswith("ARG ") and "=" in line)  # fmt: skip
+    base = arguments["BASE_IMAGE"]  # the default; scripts/compose-check.sh gives a local one where it must
     assert base.count(".") >= 2 and "-" in base, base  # python:3.11.11-slim-bookworm, not a floating tag
-    assert "download.pytorch.org/whl/cpu" in dockerfile  # the CPU torch its comment promises
+    assert "FROM ${BASE_IMAGE}" in dockerfile.splitlines()
+    # The CPU torch its comment promises, by default; the wheels stage is empty unless a build gives one.
+    assert arguments["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"
+    assert arguments["WHEELS_IMAGE"] == "scratch"
     ignored = (COMPOSE.parent / ".dockerignore").read_text().split()
     assert {".venv", "runs", ".git", "secrets"} <= set(ignored)
 
@@ -155,3 +191,23 @@ def test_a_restarted_learner_or_curriculum_container_continues_the_run(compose):
         service = compose["services"][name]
         assert "--continue" in service["command"] and service["restart"] == "on-failure", name
         assert flag(service["command"], "--run-dir") == "/runs/compose"
+
+
+def test_the_local_override_runs_dcrl_router_with_the_same_secured_config(compose, local):
+    """compose.local.yaml replaces only the router's image and command: the same secrets, port and config file."""
+    assert set(local["services"]) == {"zenohd"}
+    router = local["services"]["zenohd"]
+    assert set(router) <= {"build", "image", "command", "restart"}  # secrets, ports: compose.yaml's, merged
+    assert router["image"] == compose["services"]["learner"]["image"]  # the dcrl image, built from this repository
+    command = router["command"]
+    assert command[0] == "router" and flag(command, "--zenoh-config") == f"{MOUNT}/{ROUTER}.json5"
+    assert "--listen" not in command and "--connect" not in command  # the config's TLS listener only
+    parses("router", command)
+    # Where compose.yaml's zenohd command reads its config, the override reads the same file.
+    assert flag(compose["services"]["zenohd"]["command"], "-c") == flag(command, "--zenoh-config")
+
+
+def test_the_check_script_uses_the_documented_init_and_both_compose_files():
+    script = (COMPOSE.parent / "scripts" / "compose-check.sh").read_text()
+    assert "sed -n 's/^#   dcrl secure init //p' compose.yaml" in script  # the header's line, not a copy of it
+    assert "compose.local.yaml" in script and "down -v" in script and "trap cleanup EXIT" in script
