@@ -189,6 +189,38 @@ class Departures:
         return departed
 
 
+RECALL_EVERY_SECONDS = 2.0
+"""How often a service asks a `latest/...` queryable again while it waits for a departed service's state."""
+
+
+class Recall:
+    """When to ask a departed service's `latest/...` queryable again: from its departure on, every `every` s, until
+    a state of it arrives.
+
+    A departure is not always one: a session that loses its router hears every liveliness token it knew as gone, so a
+    service that never left looks departed too, and one that publishes only when its state changes (the curriculum)
+    would not be heard from again for long. Asking `latest/...` is what a late joiner does; it gets the state at
+    once from a service that is there, and nothing from one that is not.
+    """
+
+    def __init__(self, every: float = RECALL_EVERY_SECONDS) -> None:
+        self.every = every
+        self._due: float | None = None
+
+    def departed(self, now: float) -> None:
+        self._due = now
+
+    def arrived(self) -> None:
+        self._due = None
+
+    def due(self, now: float) -> bool:
+        """Whether to ask now (then not again for `every` s)."""
+        if self._due is None or now < self._due:
+            return False
+        self._due = now + self.every
+        return True
+
+
 class LiveIncarnations:
     """The learner incarnations whose liveliness tokens are there now (`Keys.learner_incarnation`), kept from a
     liveliness subscriber with history: a token declared before this process subscribed counts too."""

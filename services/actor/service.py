@@ -24,9 +24,9 @@ from dcrl.core.agent.goals import make_goal_selector
 from dcrl.core.agent.policy import Policy, weight_templates
 from dcrl.core.agent.rollout import ExplorationNoise, run_episode
 from dcrl.core.config import RunConfig
-from dcrl.core.strategies import strategy_parts
 from dcrl.core.data import CurriculumState, PolicySnapshot
 from dcrl.core.envs import make_env
+from dcrl.core.strategies import strategy_parts
 from dcrl.protocol import (
     EPISODE_QOS,
     Credits,
@@ -40,6 +40,7 @@ from dcrl.protocol.session import SessionConfig, SessionError
 from dcrl.services.actor.following import MAX_CLOCK_SKEW_MS, Verdict, policy_verdict
 from dcrl.services.runtime import (
     PARENT_PID_VARIABLE,
+    Recall,
     ServiceRuntime,
     configure_logging,
     install_signal_handlers,
@@ -145,6 +146,7 @@ class ActorService:
         self.policy_order: tuple[int, int] = (-1, -1)  # (incarnation, version) of the policy in use
         self.policies_kept_over = 0  # valid policies not followed: older, or not the live learner's (`following`)
         self.curriculum: CurriculumState | None = None
+        self.curriculum_recall = Recall()  # asks `latest/curriculum` after a departure, until a state arrives
         self.counters = ActorCounters()
 
     def declare(self) -> None:
@@ -173,15 +175,23 @@ class ActorService:
             )
             if snapshot is not None:
                 self.consider(snapshot, message.key)
-        if self.curriculum_departures.take() and self.curriculum is not None:
-            # Its goals may be stale by the time it returns: pursue the task's own goals until it publishes again.
-            log.warning("actor %d: the curriculum is gone; pursuing the task's goals until it returns", self.actor_id)
-            self.curriculum = None
+        if self.curriculum_departures.take():
+            self.curriculum_recall.departed(time.monotonic())
+            if self.curriculum is not None:
+                # Its goals may be stale by the time it returns: pursue the task's own goals until it is back.
+                log.warning("actor %d: the curriculum is gone; pursuing the task's goals until it returns",
+                            self.actor_id)  # fmt: skip
+                self.curriculum = None
+        if self.curriculum_recall.due(time.monotonic()):
+            # It may never have left (this actor lost its link to the router): its state at once, if it is there.
+            for reply in self.runtime.query_latest(self.keys.latest_curriculum, timeout=1.0):
+                self.curriculum_updates.put(reply)
         message = self.curriculum_updates.take()
         if message is not None:
             state = rejections.decode(lambda payload: decode_curriculum(payload, self.task), message)
             if state is not None:
                 self.curriculum = state
+                self.curriculum_recall.arrived()
         message = self.credit_updates.take()
         if message is not None:
             credits = rejections.decode(decode_credits, message)

@@ -38,7 +38,7 @@ from dcrl.protocol import (
     encode_policy,
     encode_test_result,
 )
-from dcrl.services.runtime import KeyedInbox, Received, ServiceRuntime
+from dcrl.services.runtime import KeyedInbox, Recall, Received, ServiceRuntime
 
 from .ledger import MAX_ACTORS, EpisodeLedger
 from .loop import TrainingLoop
@@ -64,6 +64,7 @@ class LearnerService:
         # This start of the learner: its snapshots supersede any earlier start's, whatever their versions.
         self.incarnation = time.time_ns() // 1_000_000
         self.curriculum: CurriculumState | None = None
+        self.curriculum_recall = Recall()  # asks `latest/curriculum` after a departure, until a state arrives
         self._credits_sent = 0.0
         self.last_insert = time.monotonic()
         self._stall_warned = 0.0
@@ -101,16 +102,23 @@ class LearnerService:
         if message is not None:
             self._accept(message)
         self.drain_episodes()
-        if self.curriculum_departures.take() and self.curriculum is not None:
-            # No augmentation with goals the curriculum may no longer hold; the next state it publishes restores it.
-            log.warning("the curriculum is gone: no transition augmentation until it returns")
-            self.curriculum = None
-            self.loop.learner.set_augmentation_goals(np.zeros((0, self.task.goal_dim), np.float32))
+        if self.curriculum_departures.take():
+            self.curriculum_recall.departed(time.monotonic())
+            if self.curriculum is not None:
+                # No augmentation with goals the curriculum may no longer hold; its next state restores it.
+                log.warning("the curriculum is gone: no transition augmentation until it returns")
+                self.curriculum = None
+                self.loop.learner.set_augmentation_goals(np.zeros((0, self.task.goal_dim), np.float32))
+        if self.curriculum_recall.due(time.monotonic()):
+            # It may never have left (this learner lost its link to the router): its state at once, if it is there.
+            for reply in self.runtime.query_latest(self.keys.latest_curriculum, timeout=0.5):
+                self.curriculum_updates.put(reply)
         update = self.curriculum_updates.take()
         if update is not None:
             state = self.runtime.rejections.decode(lambda payload: decode_curriculum(payload, self.task), update)
             if state is not None:
                 self.curriculum = state
+                self.curriculum_recall.arrived()
                 self.loop.learner.use_curriculum(state)
 
     def _accept(self, message: Received) -> None:
