@@ -539,9 +539,10 @@ class Measured:
     def summary(self) -> str:
         held = len(self.latencies_ms)
         median = statistics.median(self.latencies_ms) if held else float("nan")
+        sent = "" if self.to_actor_hosts_mb is None else f"; {self.to_actor_hosts_mb:.0f} MB to the actor hosts"
         return (
             f"{self.env_steps_per_second:.0f} env steps/s; broadcasts held by every actor {held}/{self.broadcasts}, "
-            f"median {median:.1f} ms, p95 {self.percentile(0.95):.1f} ms (every latency in results.json)"
+            f"median {median:.1f} ms, p95 {self.percentile(0.95):.1f} ms (every latency in results.json){sent}"
         )
 
     def percentile(self, share: float) -> float:

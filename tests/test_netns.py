@@ -9,8 +9,9 @@ with the demo's settings (single-worker preset, a test every 1,000 env steps) re
 embedded run does; then, with the run going on:
 
 (a) actor 1's host is off the network for 30 s (its switch port down: packets dropped, no error anywhere), pulled
-    while the actor plays an episode, and comes back: the actor rejoins, the learner never stalls (actor 0 goes
-    on), and the episode sent into the dead link is counted lost, by the learner and by the actor alike;
+    (most likely) while the actor plays an episode, and comes back: the actor rejoins, the learner never stalls
+    (actor 0 goes on), and an episode sent into the dead link is counted lost, by the learner and by the actor alike
+    (the ledger keeps the last sequence number of an actor it forgot after 60 s of silence, services/learner/ledger.py);
 (b) the router is killed (SIGKILL) and started again: every service reconnects and the run goes on;
 (c) the learner's host is cut off for 20 s while it trains and broadcasts (beyond zenoh's 10-s lease, so every
     session with it closes): the run goes on, and the actors follow the learner's newer policy afterwards.
@@ -257,7 +258,7 @@ def test_an_actor_host_off_the_network_for_30_s_rejoins(net: Net) -> None:
     episodes_before = net.counter("actor", "episodes", "1")
     lost_before = net.counter("learner", "episodes_lost")
     written_off_before = net.counter("actor", "episodes_written_off", "1")
-    # Pulled while the actor plays an episode: its next episode goes into the dead link, and is lost.
+    # Pulled while the actor plays an episode (most likely): the episode goes into the dead link, and is lost.
     mid_episode = wait_until_playing(rollout_process(net.deployment.processes["actor1"].pid), 120)
     down = time.time()
     hosts.link_down("actor1")
@@ -307,16 +308,17 @@ def test_an_actor_host_off_the_network_for_30_s_rejoins(net: Net) -> None:
     def lost() -> float:
         return net.counter("learner", "episodes_lost", since=up) - lost_before
 
-    if mid_episode:
-        net.wait("actor 1 writing off its lost episode", lambda: written_off() >= 1, 120)
+    # By its new episode the actor has written off what it lost (the first credits after it rejoined showed it
+    # missing); the learner counts it with that episode. The cut caught an episode in play unless the busy spell
+    # seen was the actor taking new weights (0.55 MB decoded and built): then nothing was lost, and both say 0.
     net.wait("the learner counting what actor 1 wrote off", lambda: lost() >= written_off(), 120)
     assert lost() == written_off(), (lost(), written_off())
     view = net.healthy_view()
     assert row(view, "learner")["lost"] == lost_before + lost(), view
     net.note(
-        f"(a) cut {'while actor 1 played an episode' if mid_episode else 'while actor 1 waited for credits'}: "
-        f"lost episodes: the learner counts {lost():.0f} (dcrl status: lost {row(view, 'learner')['lost']}), "
-        f"actor 1 wrote off {written_off():.0f}; dcrl status: healthy, 2 actors"
+        f"(a) cut {'while actor 1 was busy' if mid_episode else 'while actor 1 waited for credits'}: lost episodes: "
+        f"the learner counts {lost():.0f} (dcrl status: lost {row(view, 'learner')['lost']}), actor 1 wrote off "
+        f"{written_off():.0f}; dcrl status: healthy, 2 actors"
     )
 
 

@@ -20,7 +20,8 @@ PENDING_PER_ACTOR = 16
 MAX_ACTORS = 1024
 """Actors tracked at once; beyond it an episode of a new actor id is refused (counted) until one goes quiet."""
 QUIET_AFTER_SECONDS = 60.0
-"""An actor unheard this long, with nothing pending, leaves the credits message (its record is forgotten)."""
+"""An actor unheard this long, with nothing pending, leaves the credits message (its record is forgotten, all but
+its last sequence number: an actor that comes back, its host off the network meanwhile, still has its gap counted)."""
 
 
 @dataclass
@@ -44,6 +45,8 @@ class EpisodeLedger:
         self.overflowed = 0  # episodes refused: an actor's queue was full or too many actors
         self.lost = 0  # episodes never received: gaps in an actor's sequence numbers
         self.restarts = 0  # times an actor's sequence went back (a restarted actor reusing its id)
+        # Last sequence numbers of forgotten actors, oldest first, at most max_actors of them.
+        self._forgotten: collections.OrderedDict[int, int] = collections.OrderedDict()
         self._turn: collections.deque[int] = collections.deque()  # actor ids with pending episodes, in turn order
 
     def receive(self, episode: Episode, now: float) -> bool:
@@ -55,7 +58,7 @@ class EpisodeLedger:
             if len(self.actors) >= self.max_actors:
                 self.overflowed += 1
                 return False
-            record = self.actors[episode.actor_id] = ActorRecord()
+            record = self.actors[episode.actor_id] = ActorRecord(self._forgotten.pop(episode.actor_id, 0))
         record.heard_at = now
         if episode.sequence <= record.last_sequence:
             # The sequence went back: the actor restarted under the same id and counts from 1 again.
@@ -90,7 +93,9 @@ class EpisodeLedger:
     def forget_quiet(self, now: float) -> None:
         quiet = [i for i, r in self.actors.items() if not r.pending and now - r.heard_at > self.quiet_after]
         for actor_id in quiet:
-            del self.actors[actor_id]
+            self._forgotten[actor_id] = self.actors.pop(actor_id).last_sequence
+        while len(self._forgotten) > self.max_actors:
+            self._forgotten.popitem(last=False)
 
     def credits(self, incarnation: int, now: float) -> Credits:
         self.forget_quiet(now)
