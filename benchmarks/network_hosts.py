@@ -2,7 +2,7 @@
 
 The hosts are network namespaces (scripts/netns_hosts.py): `router`, `learner` (the learner and the curriculum),
 `actor0`, `actor1` (one actor each) and `monitor`, each with an address of its own on one switch. The run is the
-secured deployment of README "Across machines": `dcrl secure init` with certificates naming the router's address,
+secured deployment of docs/deployment.md: `dcrl secure init` with certificates naming the router's address,
 mutual TLS, a password per role and the router's access control; every service a client of `dcrl router`, each
 started with `ip netns exec <host>`. Then again with the actors' links to the router through a delaying TCP proxy
 (scripts/delay_proxy.py, on the router host) at each `--delays` ms of added one-way latency, and once as the
