@@ -168,3 +168,33 @@ def test_the_policy_lag_averages_only_episodes_of_known_lag() -> None:
     # A checkpoint written before lag_episodes existed: every episode's lag was known then.
     old_checkpoint = {key: value for key, value in tally.state_dict().items() if key != "lag_episodes"}
     assert EpochTally.from_state(old_checkpoint).lag_episodes == 3
+
+
+def test_an_actor_back_after_longer_than_the_quiet_time_still_has_its_lost_episodes_counted() -> None:
+    """Its host off the network for a minute: the ledger forgets it (it leaves the credits message), but keeps its
+    last sequence number, so the episode it sent into the dead link is counted lost when the next one arrives."""
+    ledger = EpisodeLedger(quiet_after=60.0)
+    for sequence in (1, 2):
+        ledger.receive(episode(7, sequence), now=0.0)
+        ledger.pop()
+    # Episode 3 went into the dead link; 70 s later the actor is back.
+    assert 7 not in ledger.credits(incarnation=1, now=70.0).received  # forgotten: out of the credits message
+    ledger.receive(episode(7, 4), now=71.0)
+    assert ledger.lost == 1 and ledger.restarts == 0
+    assert ledger.credits(incarnation=1, now=71.0).received[7] == 4
+    # A restart under the same id after it was forgotten is still told from a return.
+    ledger.pop()
+    ledger.credits(incarnation=1, now=200.0)
+    ledger.receive(episode(7, 1), now=201.0)
+    assert ledger.restarts == 1 and ledger.lost == 1
+
+
+def test_the_ledger_keeps_at_most_max_actors_forgotten_sequences() -> None:
+    ledger = EpisodeLedger(max_actors=2, quiet_after=1.0)
+    for actor_id in range(5):
+        ledger.receive(episode(actor_id, 5), now=float(10 * actor_id))
+        ledger.pop()
+        ledger.credits(incarnation=1, now=float(10 * actor_id + 5))  # each forgotten before the next comes
+    ledger.receive(episode(0, 9), now=100.0)  # its record's sequence is gone: no gap known
+    ledger.receive(episode(4, 9), now=100.0)  # kept: 6, 7 and 8 lost
+    assert ledger.lost == 3

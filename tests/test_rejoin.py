@@ -17,12 +17,9 @@ import signal
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
-from dcrl.core.data import Episode
-from dcrl.services.learner.ledger import EpisodeLedger
 from dcrl.services.runtime import Recall
 
 from .harness import Monitor, ProcessOwner, Services, wait_until
@@ -119,48 +116,3 @@ def test_a_recall_asks_from_a_departure_on_every_interval_until_a_state_arrives(
     assert recall.due(12.0)
     recall.arrived()
     assert not recall.due(100.0)
-
-
-def episode_of(actor_id: int, sequence: int) -> Episode:
-    return Episode(
-        observation=np.zeros((3, 2), np.float32),
-        achieved_goal=np.zeros((3, 3), np.float32),
-        action=np.zeros((2, 1), np.float32),
-        goal=np.zeros(3, np.float32),
-        desired_goal=np.zeros(3, np.float32),
-        success=False,
-        exploration=False,
-        policy_version=1,
-        actor_id=actor_id,
-        sequence=sequence,
-    )
-
-
-def test_an_actor_back_after_longer_than_the_quiet_time_still_has_its_lost_episodes_counted() -> None:
-    """Its host off the network for a minute: the ledger forgets it (it leaves the credits message), but keeps its
-    last sequence number, so the episode it sent into the dead link is counted lost when the next one arrives."""
-    ledger = EpisodeLedger(quiet_after=60.0)
-    for sequence in (1, 2):
-        ledger.receive(episode_of(7, sequence), now=0.0)
-        ledger.pop()
-    # Episode 3 went into the dead link; 70 s later the actor is back.
-    assert 7 not in ledger.credits(incarnation=1, now=70.0).received  # forgotten: out of the credits message
-    ledger.receive(episode_of(7, 4), now=71.0)
-    assert ledger.lost == 1 and ledger.restarts == 0
-    assert ledger.credits(incarnation=1, now=71.0).received[7] == 4
-    # A restart under the same id after it was forgotten is still told from a return.
-    ledger.pop()
-    ledger.credits(incarnation=1, now=200.0)
-    ledger.receive(episode_of(7, 1), now=201.0)
-    assert ledger.restarts == 1 and ledger.lost == 1
-
-
-def test_the_ledger_keeps_at_most_max_actors_forgotten_sequences() -> None:
-    ledger = EpisodeLedger(max_actors=2, quiet_after=1.0)
-    for actor_id in range(5):
-        ledger.receive(episode_of(actor_id, 5), now=float(10 * actor_id))
-        ledger.pop()
-        ledger.credits(incarnation=1, now=float(10 * actor_id + 5))  # each forgotten before the next comes
-    ledger.receive(episode_of(0, 9), now=100.0)  # its record's sequence is gone: no gap known
-    ledger.receive(episode_of(4, 9), now=100.0)  # kept: 6, 7 and 8 lost
-    assert ledger.lost == 3
