@@ -19,7 +19,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -184,32 +184,55 @@ def command_starter(
     first_start: str = "started",
     pass_fds: tuple[int, ...] = (),
 ) -> Starter:
-    """A starter of `command(restarts)` as a subprocess in a session of its own, its output appended to `log_path`
-    (a restarted or resumed child keeps the log of the one before it, the crash's among them), each start marked
-    there with a line: `--- <first_start> <time> ---`, then `--- restarted (N) <time> ---`. `pass_fds` stay open
-    in the child (a lock it must hold while it lives)."""
+    """A starter of `command(restarts)` by `start_in_own_session`, its output appended to `log_path` (a restarted
+    or resumed child keeps the log of the one before it, the crash's among them), each start marked there with a
+    line: `--- <first_start> <time> ---`, then `--- restarted (N) <time> ---`. `pass_fds` stay open in the child (a
+    lock it must hold while it lives)."""
 
     def start(restarts: int) -> ChildProcess:
-        output = None
-        if log_path is not None:
-            output = log_path.open("a")
-            what = f"restarted ({restarts})" if restarts else first_start
-            output.write(f"--- {what} {time.strftime('%Y-%m-%d %H:%M:%S')} ---\n")
-            output.flush()
-        try:
-            return subprocess.Popen(
-                command(restarts),
-                stdout=output,
-                stderr=subprocess.STDOUT if output is not None else None,
-                env=dict(environment),
-                start_new_session=True,
-                pass_fds=pass_fds,
-            )
-        finally:
-            if output is not None:
-                output.close()  # the child has its own copy of the descriptor
+        what = f"restarted ({restarts})" if restarts else first_start
+        header = f"--- {what} {time.strftime('%Y-%m-%d %H:%M:%S')} ---"
+        return start_in_own_session(command(restarts), environment, log_path, header, pass_fds)
 
     return start
+
+
+def start_in_own_session(
+    command: Sequence[str],
+    environment: Mapping[str, str],
+    log_path: Path | None = None,
+    header: str = "",
+    pass_fds: tuple[int, ...] = (),
+    *,
+    stdin: int | None = None,
+    preexec_fn: Callable[[], object] | None = None,
+) -> subprocess.Popen[bytes]:
+    """Start `command` with `environment` as the leader of a session (and process group) of its own: a Ctrl-C at
+    the terminal reaches the caller alone, and a signal to the group reaches whatever the child starts too.
+
+    With `log_path`, the line `header` is appended to that file, then the child's stdout and stderr (without, it
+    writes where this process does). `pass_fds` stay open in the child (a lock it must hold while it lives);
+    `stdin` (default: this process's) and `preexec_fn` go to `subprocess.Popen` as they are.
+    """
+    output = None
+    if log_path is not None:
+        output = log_path.open("a")
+        output.write(header + "\n")
+        output.flush()
+    try:
+        return subprocess.Popen(
+            list(command),
+            env=dict(environment),
+            stdin=stdin,
+            stdout=output,
+            stderr=subprocess.STDOUT if output is not None else None,
+            pass_fds=pass_fds,
+            start_new_session=True,
+            preexec_fn=preexec_fn,
+        )
+    finally:
+        if output is not None:
+            output.close()  # the child has its own copy of the descriptor
 
 
 class SpawnedProcess:

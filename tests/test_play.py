@@ -346,7 +346,7 @@ def test_the_cli_writes_a_video_of_the_episodes_frames(
     assert frames == steps + 1 == 51  # the reset, then each of FetchReach's 50 steps
     assert seconds == pytest.approx(51 / 25, abs=0.05)  # real time: the env's render_fps
     assert f"video {out}: 51 frames, 480x360 at 25 fps, rendered with {gl_backend}" in result.stdout
-    assert sorted(path.name for path in out.parent.iterdir()) == ["out.mp4"]  # no .partial left
+    assert sorted(path.name for path in out.parent.iterdir()) == ["out.mp4"]  # no .tmp left
 
 
 @pytest.mark.process

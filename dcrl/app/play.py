@@ -20,7 +20,7 @@ episode after episode. Each episode contributes T+1 frames for its T steps: the 
 after each step (51 frames, 2.04 s at the env's 25 fps, for a 50-step Fetch episode); the target sphere marks the
 goal pursued. Rendering reads the simulation and never steps it, so the episodes, their goals and their successes
 are those of a play without a video. The file appears under its name only once complete (ffmpeg writes
-`<name>.partial` first), so a play cut short leaves no truncated video behind.
+`<name>.tmp` first, `dcrl.core.files.temporary_beside`), so a play cut short leaves no truncated video behind.
 
 MuJoCo's offscreen renderer needs an OpenGL backend, named by MUJOCO_GL, which mujoco reads once, when it is first
 imported: `select_gl_backend` must run before anything in the process imports mujoco or gymnasium_robotics (this
@@ -57,6 +57,7 @@ from dcrl.core.config import RunConfig
 from dcrl.core.data import Episode
 from dcrl.core.envs import make_env
 from dcrl.core.errors import ConfigError
+from dcrl.core.files import replace_durably, temporary_beside
 from dcrl.core.runs import CURRICULUM_CHECKPOINT, LEARNER_CHECKPOINT, SERIAL_CHECKPOINT, load_run_config
 from dcrl.core.seeding import evaluation_env_seed, evaluation_rng
 from dcrl.services.learner.ddpg import DDPG
@@ -345,28 +346,29 @@ class RecordFrames(gym.Wrapper):
 class VideoWriter:
     """Frames into an H.264 mp4 through the ffmpeg binary imageio-ffmpeg ships.
 
-    ffmpeg writes `<path>.partial`; `finish` renames it to `path` once every frame is encoded, `abort` deletes it.
+    ffmpeg writes `<path>.tmp`; `finish` puts it in the place of `path` once every frame is encoded
+    (`dcrl.core.files.replace_durably`), `abort` deletes it.
     """
 
     def __init__(self, path: Path, width: int, height: int, fps: float) -> None:
         import imageio_ffmpeg  # only a recording needs it
 
         self.path, self.width, self.height, self.fps = path, width, height, fps
-        self.partial = path.with_name(path.name + ".partial")
+        self.temporary = temporary_beside(path)
         self.frames = 0
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             raise PlayError(f"cannot write the video {path}: {first_line(error)}") from None
         self._encoder = imageio_ffmpeg.write_frames(
-            str(self.partial),
+            str(self.temporary),
             (width, height),
             fps=fps,
             codec="libx264",
             pix_fmt_out="yuv420p",
             macro_block_size=1,  # Video checked the sides are even; never let ffmpeg rescale the frames
             ffmpeg_log_level="error",
-            output_params=["-f", "mp4"],  # the container by name, not by the file's .partial suffix
+            output_params=["-f", "mp4"],  # the container by name, not by the file's .tmp suffix
         )
         self._encoder.send(None)  # starts ffmpeg
 
@@ -385,14 +387,14 @@ class VideoWriter:
     def finish(self) -> RecordedVideo:
         """Close the encoder (ffmpeg writes the file's index) and put the file in place."""
         self._encoder.close()
-        if not self.partial.is_file() or self.partial.stat().st_size == 0:
-            raise PlayError(f"ffmpeg wrote no video at {self.partial}")
-        os.replace(self.partial, self.path)
+        if not self.temporary.is_file() or self.temporary.stat().st_size == 0:
+            raise PlayError(f"ffmpeg wrote no video at {self.temporary}")
+        replace_durably(self.temporary, self.path)
         return RecordedVideo(self.path, self.frames, self.fps, self.width, self.height)
 
     def abort(self) -> None:
         self._encoder.close()
-        self.partial.unlink(missing_ok=True)
+        self.temporary.unlink(missing_ok=True)
 
 
 # --- The OpenGL backend ----------------------------------------------------------------------------------------------

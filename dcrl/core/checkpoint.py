@@ -2,15 +2,13 @@
 
 A checkpoint is a nested dict of tensors, numbers, strings, lists and dicts (numpy generator states are dicts of
 ints), saved with torch.save and read with `torch.load(weights_only=True)`, which refuses anything else: a
-checkpoint from a stranger cannot run code. Writes go to a temporary file that is flushed to disk and then renamed
-over the old one, so a crash mid-write leaves the previous checkpoint whole; the folder is flushed too, so a file
-that `save_atomically` returned from is on disk under its name (what the replay segments of a resume checkpoint
-rely on before deleting the files it no longer lists).
+checkpoint from a stranger cannot run code. Writes are atomic and durable (`dcrl.core.files.atomic_write`): a crash
+mid-write leaves the previous checkpoint whole, and a file that `save_atomically` returned from is on disk under its
+name (what the replay segments of a resume checkpoint rely on before deleting the files it no longer lists).
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -18,26 +16,13 @@ import numpy as np
 import torch
 
 from dcrl.core.data import NormalizerStats, PolicySnapshot
+from dcrl.core.files import atomic_write
 
 
 def save_atomically(state: dict[str, Any], path: Path) -> None:
-    """torch.save to `path`.tmp, fsync, rename over `path` (rename is atomic on POSIX), fsync the folder."""
-    temporary = path.with_name(path.name + ".tmp")
-    with temporary.open("wb") as handle:
+    """torch.save to `path`, whole or not at all (`dcrl.core.files.atomic_write`)."""
+    with atomic_write(path) as handle:
         torch.save(state, handle)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temporary, path)
-    fsync_folder(path.parent)
-
-
-def fsync_folder(folder: Path) -> None:
-    """Flush a folder's entries to disk, so the renames in it survive a crash of the machine."""
-    descriptor = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

@@ -18,7 +18,6 @@ matplotlib is imported by the drawing functions only, so recording and saving co
 
 from __future__ import annotations
 
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 
 from dcrl.core.data import CurriculumPayload, CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks
 from dcrl.core.envs.geometry import Rectangle, SceneGeometry, check_rectangle, scene_geometry
+from dcrl.core.files import atomic_write
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -291,8 +291,7 @@ def save_goal_view(view: GoalView, run_dir: Path) -> Path:
     """Write `view` as `<run_dir>/goals/epoch_<NNNN>.npz` (replacing that epoch's file whole); its path."""
     path = goal_view_path(run_dir, view.epoch)
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(path.name + ".tmp")
-    with temporary.open("wb") as handle:
+    with atomic_write(path) as handle:
         np.savez(
             handle,
             format=np.int64(GOAL_VIEW_FORMAT),
@@ -310,7 +309,6 @@ def save_goal_view(view: GoalView, run_dir: Path) -> Path:
             desired_region=np.array(view.desired_region, dtype=np.float64),
             obstacles=view.obstacles,
         )
-    os.replace(temporary, path)
     return path
 
 

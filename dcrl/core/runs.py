@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from dcrl.core.config import RunConfig
 from dcrl.core.errors import ConfigError
+from dcrl.core.files import LockFile, lock_holder, write_bytes_atomically
 from dcrl.core.metrics import METRIC_COLUMNS, EpochMetrics, UpdateWindow
 from dcrl.core.settings import declared_settings
 
@@ -74,12 +75,11 @@ class RunFolder:
         (path / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
         kept = [row for row in _read_rows(path) if float(row["env_steps"]) <= _resume_at] if resuming else []
         # The kept rows go to a new file that replaces the old one whole: a crash here loses no history.
-        temporary = path / "metrics.csv.tmp"
-        with temporary.open("w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=METRIC_COLUMNS)
-            writer.writeheader()
-            writer.writerows(kept)
-        os.replace(temporary, path / "metrics.csv")
+        table = io.StringIO(newline="")
+        writer = csv.DictWriter(table, fieldnames=METRIC_COLUMNS)
+        writer.writeheader()
+        writer.writerows(kept)
+        write_bytes_atomically(path / "metrics.csv", table.getvalue().encode())
         if resuming:
             from dcrl.core.goal_scatter import prune_goal_views
 
@@ -185,46 +185,6 @@ class RunFolderBusyError(ConfigError):
     """A run was pointed at a folder that another living process is writing."""
 
 
-def take_flock(fd: int, patience: float = 0.2) -> bool:
-    """An exclusive flock on `fd`, or False when another process still holds one after `patience` seconds.
-
-    The patience is for probes: `lock_holder` (a `dcrl experiment status`) holds a shared lock for microseconds,
-    which must not pass for a process that writes the run (and holds it for hours)."""
-    import fcntl  # POSIX only: imported where a lock is taken, so the rest of dcrl.core.runs imports everywhere
-
-    deadline = time.monotonic() + patience
-    while True:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            return True
-        except BlockingIOError:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.01)
-
-
-def lock_holder(path: Path) -> dict[str, Any] | None:
-    """Who holds the lock file `path` (what it wrote there), or None when no process holds it."""
-    import fcntl
-
-    if not path.is_file():
-        return None
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            try:
-                holder = json.loads(path.read_text() or "{}")
-            except json.JSONDecodeError:
-                holder = {}
-            return holder if isinstance(holder, dict) else {}
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return None
-    finally:
-        os.close(fd)
-
-
 @contextlib.contextmanager
 def holding_run_folder(path: Path, service: Literal["learner", "curriculum"] | None = None) -> Iterator[int]:
     """Hold the run folder `path` for this process while the block runs; the block gets the lock's descriptor.
@@ -244,25 +204,24 @@ def holding_run_folder(path: Path, service: Literal["learner", "curriculum"] | N
     lock_name = RUN_LOCK if service is None else SERVICE_LOCKS[service]
     created = not path.exists()
     path.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path / lock_name, os.O_RDWR | os.O_CREAT, 0o644)
+    lock = LockFile(path / lock_name)
     try:
-        if not take_flock(fd):
-            holder = lock_holder(path / lock_name) or {}
+        if not lock.acquire():
+            holder = lock_holder(lock.path) or {}
             who = f"pid {holder['pid']} on {holder.get('host')}" if holder.get("pid") else "another process"
             writer = "run" if service is None else service
             raise RunFolderBusyError(
                 f"{path} is being written by another {writer} ({who}): wait for it to end, or stop it (Ctrl-C or "
                 "SIGTERM keeps its checkpoint) and continue it with --resume"
             )
-        os.ftruncate(fd, 0)
-        holder_text = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()})
-        os.pwrite(fd, holder_text.encode(), 0)
-        yield fd
+        lock.describe({"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()})
+        assert lock.fd is not None
+        yield lock.fd
     finally:
         if created and [entry.name for entry in path.iterdir()] == [lock_name]:
             (path / lock_name).unlink()
             path.rmdir()
-        os.close(fd)
+        lock.release()
 
 
 def _read_rows(path: Path) -> list[dict[str, str]]:

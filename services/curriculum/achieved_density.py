@@ -23,6 +23,14 @@ What the authors' code (spitis/mrl) does, and where this module departs from it:
   against 10,000 took 0.4 s against sklearn's 1.1 s on Fetch-like goals (0.17 s against 0.26 s on standard-normal
   ones), 100 goals 45-50 ms against 100-110 ms, on a loaded 2-core machine. A fit is a mean and a std (about 1 ms
   for 10,000 goals; sklearn builds a kd-tree, 15-20 ms).
+- Why DCRL's KDE (`density.py`, M_ag and M_dg) stays sklearn's: the two hardly ever agree to the last bit. On 1000
+  standard-normal 3-D goals at bandwidth 0.37, 95% of 20,000 queries differ in the last bits even near the goals (up
+  to 1e-12 nats within 5 nats of the peak density); the gap grows to 6e-7 nats at 15-20 nats below the peak, 4e-3 at
+  20-30, 13 at 30-60 and 54 beyond. DCRL uses exp(log density) divided by the peak, where that tail is below 1e-13
+  and weighs nothing in Eq. 2-6, so sklearn's error does not matter there; but numpy's numbers would change every
+  density in its last bits, and with them the exploration goals of every run, which must repeat bit for bit from
+  their config and checkpoints. MEGA ranks log densities in the tail itself, so it needs the exact one. (The reason
+  for both KDEs is kept here; `density.py` refers to it and docs/algorithm.md, "Two KDEs", sums it up.)
 - KL. Every 100 optimize steps mrl draws 1000 desired goals (with replacement), z-scores them with the achieved
   KDE's mean and std, fits a second KDE (same kernel and bandwidth) on them and scores the same 1000 points under
   both: KL = mean log p_dg - mean log p_ag. Both densities live in the same standardized space, so the Jacobian of

@@ -6,7 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from dcrl.core.checkpoint import array_to_tensor, tensor_to_array
+from dcrl.core.checkpoint import arrays_to_tensors
+from dcrl.core.ring_buffer import RingBuffer
 
 
 class GoalBuffer:
@@ -21,12 +22,10 @@ class GoalBuffer:
             raise ValueError(f"GoalBuffer needs capacity >= 1 and goal_dim >= 1, got {capacity} and {goal_dim}")
         self.capacity = capacity
         self.goal_dim = goal_dim
-        self._goals = np.zeros((capacity, goal_dim), dtype=np.float32)
-        self._next = 0  # the slot the next goal goes to: the oldest goal once the buffer is full
-        self._size = 0
+        self._ring = RingBuffer(capacity, (goal_dim,), np.float32)
 
     def __len__(self) -> int:
-        return self._size
+        return len(self._ring)
 
     def add(self, goals: np.ndarray) -> None:
         """Append goals of shape (n, goal_dim) or one goal of shape (goal_dim,), oldest first."""
@@ -37,29 +36,15 @@ class GoalBuffer:
             raise ValueError(f"goals must have shape (n, {self.goal_dim}) or ({self.goal_dim},), got {goals.shape}")
         if not np.isfinite(goals).all():
             raise ValueError("goals hold NaN or inf")
-        # Of a batch larger than the buffer only the newest `capacity` goals would survive anyway.
-        goals = goals[-self.capacity :]
-        slots = (self._next + np.arange(len(goals))) % self.capacity
-        self._goals[slots] = goals
-        self._next = (self._next + len(goals)) % self.capacity
-        self._size = min(self._size + len(goals), self.capacity)
+        self._ring.extend(goals)
 
     def goals(self) -> np.ndarray:
         """A copy of the stored goals, oldest first: shape (len(self), goal_dim), float32."""
-        if self._size < self.capacity:
-            return self._goals[: self._size].copy()
-        return np.concatenate([self._goals[self._next :], self._goals[: self._next]])
+        return self._ring.oldest_first()
 
     def state_dict(self) -> dict[str, Any]:
-        return {"goals": array_to_tensor(self._goals), "next": self._next, "size": self._size}
+        """The ring's slots as they lie (a tensor, `goals`) and its position (`next`, `size`)."""
+        return arrays_to_tensors(self._ring.state_dict("goals"))
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        goals = tensor_to_array(state["goals"])
-        if goals.shape != self._goals.shape:
-            raise ValueError(
-                f"goal buffer checkpoint holds shape {goals.shape}; this buffer is {self._goals.shape}: "
-                "build it with the checkpoint's buffer size and task"
-            )
-        self._goals[:] = goals
-        self._next = int(state["next"])
-        self._size = int(state["size"])
+        self._ring.load_state_dict(state, "goals", "goal buffer", "buffer size and task")

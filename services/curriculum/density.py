@@ -1,4 +1,8 @@
-"""The KDE density models M_ag and M_dg of Section IV: a Gaussian KDE on z-scored goals."""
+"""The KDE density models M_ag and M_dg of Section IV: a Gaussian KDE on z-scored goals (scikit-learn's).
+
+MEGA's achieved-goal density is another Gaussian KDE, in numpy (`achieved_density.py`); its module docstring says
+why both exist ("Why DCRL's KDE stays sklearn's").
+"""
 
 from __future__ import annotations
 

@@ -52,6 +52,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from dcrl.core.checkpoint import array_to_tensor
+from dcrl.core.ring_buffer import RingBuffer
 
 # Elements of each (chunk, T+1, J) array built per chunk of trajectories in `hgg_cost_matrix`: 2**21 float64 are
 # 16 MiB, so P = 1000, T+1 = 51, J = 50 takes 2 chunks, at most about 50 MiB at once whatever P is.
@@ -84,13 +85,12 @@ class TrajectoryPool:
             raise ValueError(f"min_movement must be finite and >= 0, got {min_movement}")
         self.capacity = capacity
         self.min_movement = float(min_movement)
-        self._achieved: np.ndarray | None = None  # (capacity, T+1, G), allocated at the first insert
-        self._initial: np.ndarray | None = None  # (capacity, obs_dim)
-        self._next = 0  # the slot the next trajectory goes to: the oldest one once the pool is full
-        self._size = 0
+        # Two rings written together, so always at the same position; made at the first insert, which fixes the shapes.
+        self._achieved: RingBuffer | None = None  # rows (T+1, G)
+        self._initial: RingBuffer | None = None  # rows (obs_dim,)
 
     def __len__(self) -> int:
-        return self._size
+        return 0 if self._achieved is None else len(self._achieved)
 
     def insert(self, achieved_goal: np.ndarray, initial_observation: np.ndarray) -> bool:
         """Keep the trajectory if its object moved more than `min_movement`; return whether it was kept."""
@@ -106,18 +106,16 @@ class TrajectoryPool:
         if self._achieved is None or self._initial is None:
             self._allocate(achieved_goal.shape, initial_observation.shape[0])
         assert self._achieved is not None and self._initial is not None
-        if achieved_goal.shape != self._achieved.shape[1:] or initial_observation.shape != self._initial.shape[1:]:
+        if achieved_goal.shape != self._achieved.row_shape or initial_observation.shape != self._initial.row_shape:
             raise ValueError(
-                f"this pool holds trajectories of shape {self._achieved.shape[1:]} with observations of shape "
-                f"{self._initial.shape[1:]}, got {achieved_goal.shape} and {initial_observation.shape}"
+                f"this pool holds trajectories of shape {self._achieved.row_shape} with observations of shape "
+                f"{self._initial.row_shape}, got {achieved_goal.shape} and {initial_observation.shape}"
             )
         movement = float(np.linalg.norm(achieved_goal[-1].astype(np.float64) - achieved_goal[0]))
         if not movement > self.min_movement:
             return False
-        self._achieved[self._next] = achieved_goal
-        self._initial[self._next] = initial_observation
-        self._next = (self._next + 1) % self.capacity
-        self._size = min(self._size + 1, self.capacity)
+        self._achieved.append(achieved_goal)
+        self._initial.append(initial_observation)
         return True
 
     def add_episode(self, episode: Any) -> bool:
@@ -131,12 +129,11 @@ class TrajectoryPool:
         """
         if self._achieved is None or self._initial is None:
             return np.zeros((0, 0, 0), dtype=np.float32), np.zeros((0, 0), dtype=np.float32)
-        order = (self._next - self._size + np.arange(self._size)) % self.capacity
-        return self._achieved[order].copy(), self._initial[order].copy()
+        return self._achieved.oldest_first(), self._initial.oldest_first()
 
     def copies(self) -> np.ndarray:
         """How many tasks each kept trajectory (oldest first) may serve under the authors' padding of the pool."""
-        return padding_copies(self._size, self.capacity)
+        return padding_copies(len(self), self.capacity)
 
     def state_dict(self) -> dict[str, Any]:
         """The kept trajectories oldest first, as tensors (what `dcrl.core.checkpoint` saves), and the settings."""
@@ -164,19 +161,16 @@ class TrajectoryPool:
             )
         self.min_movement = float(state["min_movement"])
         self._achieved = self._initial = None
-        self._next = self._size = 0
         if len(achieved) == 0:
             return
         self._allocate(achieved.shape[1:], initial.shape[1])
         assert self._achieved is not None and self._initial is not None
-        self._achieved[: len(achieved)] = achieved
-        self._initial[: len(initial)] = initial
-        self._size = len(achieved)
-        self._next = self._size % self.capacity
+        self._achieved.load_oldest_first(achieved)
+        self._initial.load_oldest_first(initial)
 
     def _allocate(self, trajectory_shape: tuple[int, ...], observation_dim: int) -> None:
-        self._achieved = np.zeros((self.capacity, *trajectory_shape), dtype=np.float32)
-        self._initial = np.zeros((self.capacity, observation_dim), dtype=np.float32)
+        self._achieved = RingBuffer(self.capacity, trajectory_shape, np.float32)
+        self._initial = RingBuffer(self.capacity, (observation_dim,), np.float32)
 
 
 def padding_copies(size: int, capacity: int) -> np.ndarray:

@@ -21,6 +21,7 @@ from scipy.special import digamma
 from sklearn.mixture import BayesianGaussianMixture
 from threadpoolctl import threadpool_limits
 
+from dcrl.core.ring_buffer import RingBuffer
 from dcrl.core.trajectories import GaussianMixtureParameters
 
 # The curriculum's default window of trajectories. MEP refits once per epoch on the whole replay buffer; the paper
@@ -124,12 +125,10 @@ class TrajectoryBuffer:
         self.capacity = capacity
         self.trajectory_length = trajectory_length
         self.goal_dim = goal_dim
-        self._achieved_goal = np.zeros((capacity, trajectory_length, goal_dim), dtype=np.float32)
-        self._next = 0  # the slot the next trajectory goes to: the oldest one once the buffer is full
-        self._size = 0
+        self._ring = RingBuffer(capacity, (trajectory_length, goal_dim), np.float32)
 
     def __len__(self) -> int:
-        return self._size
+        return len(self._ring)
 
     def add(self, achieved_goal: np.ndarray) -> None:
         """Append one episode's achieved goals, shape (T + 1, goal_dim)."""
@@ -139,37 +138,19 @@ class TrajectoryBuffer:
             raise ValueError(f"a trajectory must have shape {expected} (T + 1, goal_dim), got {achieved_goal.shape}")
         if not np.isfinite(achieved_goal).all():
             raise ValueError("trajectory holds NaN or inf")
-        self._achieved_goal[self._next] = achieved_goal
-        self._next = (self._next + 1) % self.capacity
-        self._size = min(self._size + 1, self.capacity)
+        self._ring.append(achieved_goal)
 
     def trajectories(self) -> np.ndarray:
         """A copy of the stored trajectories, oldest first: (len(self), T + 1, goal_dim) float32."""
-        if self._size < self.capacity:
-            return self._achieved_goal[: self._size].copy()
-        return np.concatenate([self._achieved_goal[self._next :], self._achieved_goal[: self._next]])
+        return self._ring.oldest_first()
 
     def features(self) -> np.ndarray:
         """`trajectory_features` of the stored trajectories, oldest first: (len(self), (T + 1) * goal_dim)."""
-        return self.trajectories().reshape(self._size, self.trajectory_length * self.goal_dim)
+        return self.trajectories().reshape(len(self), self.trajectory_length * self.goal_dim)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"achieved_goal": self._achieved_goal.copy(), "next": self._next, "size": self._size}
+        """The ring's slots as they lie (a numpy array, `achieved_goal`) and its position (`next`, `size`)."""
+        return self._ring.state_dict("achieved_goal")
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        achieved_goal = np.asarray(state["achieved_goal"], dtype=np.float32)
-        if achieved_goal.shape != self._achieved_goal.shape:
-            raise ValueError(
-                f"trajectory buffer checkpoint holds shape {achieved_goal.shape}; this buffer is "
-                f"{self._achieved_goal.shape}: build it with the checkpoint's capacity and task"
-            )
-        next_slot, size = int(state["next"]), int(state["size"])
-        if not (0 <= size <= self.capacity and 0 <= next_slot < self.capacity):
-            raise ValueError(
-                f"trajectory buffer checkpoint has next = {next_slot}, size = {size}; capacity {self.capacity}"
-            )
-        if size < self.capacity and next_slot != size:
-            raise ValueError(f"trajectory buffer checkpoint is not full (size {size}) but next = {next_slot} != size")
-        self._achieved_goal[:] = achieved_goal
-        self._next = next_slot
-        self._size = size
+        self._ring.load_state_dict(state, "achieved_goal", "trajectory buffer", "capacity and task")

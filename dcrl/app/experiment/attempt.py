@@ -35,7 +35,8 @@ from dcrl.app.experiment.grid import STATE_FILE, Grid, GridRun
 from dcrl.app.experiment.state import STAMP, RunLock, StateFile, holder_text, lock_path, outside_holder
 from dcrl.core.config import RunConfig
 from dcrl.core.errors import ConfigError
-from dcrl.core.runs import lock_holder
+from dcrl.core.files import lock_holder
+from dcrl.services.supervisor import start_in_own_session
 
 
 @dataclass(frozen=True)
@@ -95,28 +96,23 @@ class Attempt:
         ticket = self.ticket
         ticket.log.parent.mkdir(parents=True, exist_ok=True)
         stamp = time.strftime(STAMP)
-        with ticket.log.open("a") as log:
-            log.write(
-                f"=== {stamp} {self.decision.action.value} ({self.decision.reason}): {shlex.join(self.command)}\n"
-            )
-            log.flush()
-            assert self.lock.fd is not None
-            from dcrl.services.runtime import PARENT_PID_VARIABLE
+        assert self.lock.fd is not None
+        from dcrl.services.runtime import PARENT_PID_VARIABLE
 
-            # A run outlives its queue (its lock tells the next queue it is running), so it must not take the queue's
-            # own launcher's pid for its parent: a dcrl train that inherits DCRL_PARENT_PID stops within a second.
-            environment = {key: value for key, value in os.environ.items() if key != PARENT_PID_VARIABLE}
-            # Its own session: a Ctrl-C at the terminal reaches the queue alone, which stops each run once, cleanly.
-            self.process = subprocess.Popen(
-                self.command,
-                env=environment,
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                pass_fds=(self.lock.fd,),
-                start_new_session=True,
-                preexec_fn=_ignore_time_limit_warning,
-            )
+        # A run outlives its queue (its lock tells the next queue it is running), so it must not take the queue's
+        # own launcher's pid for its parent: a dcrl train that inherits DCRL_PARENT_PID stops within a second.
+        environment = {key: value for key, value in os.environ.items() if key != PARENT_PID_VARIABLE}
+        # Its own session: a Ctrl-C at the terminal reaches the queue alone, which stops each run once, cleanly.
+        # Unlike a supervised service, a run reads nothing from the terminal it may outlive (stdin: /dev/null).
+        self.process = start_in_own_session(
+            self.command,
+            environment,
+            ticket.log,
+            f"=== {stamp} {self.decision.action.value} ({self.decision.reason}): {shlex.join(self.command)}",
+            (self.lock.fd,),
+            stdin=subprocess.DEVNULL,
+            preexec_fn=_ignore_time_limit_warning,
+        )
         self.lock.describe(self.process.pid)
         StateFile(ticket.state_file).record_start(
             ticket.name,

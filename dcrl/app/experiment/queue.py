@@ -27,7 +27,7 @@ from dcrl.app.experiment.grid import Grid, GridRun
 from dcrl.app.experiment.state import StateFile, holder_text, lock_path, run_holder
 from dcrl.app.experiment.status import RunState, counted_runs, failure_reason, status_of
 from dcrl.core.errors import ConfigError
-from dcrl.core.runs import lock_holder
+from dcrl.core.files import lock_holder
 
 # submitit's LocalExecutor stops a job after 2 minutes unless told otherwise; a run of the grid may take days.
 LOCAL_TIMEOUT_MIN = 60 * 24 * 30

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
-import fcntl
 import json
 import os
 import time
@@ -21,7 +20,8 @@ from typing import Any
 
 from dcrl.app.experiment.folders import Action, Executor, Outcome
 from dcrl.app.experiment.grid import Grid, GridRun
-from dcrl.core.runs import RUN_LOCK, lock_holder, take_flock
+from dcrl.core.files import LockFile, lock_holder, write_bytes_atomically
+from dcrl.core.runs import RUN_LOCK
 
 
 class RunLock:
@@ -29,31 +29,27 @@ class RunLock:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.fd: int | None = None
+        self._lock = LockFile(path)
+
+    @property
+    def fd(self) -> int | None:
+        return self._lock.fd
 
     def acquire(self) -> bool:
         """Take the lock, or False when another process holds it."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        if not take_flock(fd):
-            os.close(fd)
+        if not self._lock.acquire():
             return False
-        self.fd = fd
         self.describe(None)
         return True
 
     def describe(self, pid: int | None) -> None:
         """Write who holds the lock into the file (for `status`): the queue's pid and host, then the run's pid."""
-        assert self.fd is not None
-        text = json.dumps({"queue_pid": os.getpid(), "pid": pid, "host": os.uname().nodename, "since": time.time()})
-        os.ftruncate(self.fd, 0)
-        os.pwrite(self.fd, text.encode(), 0)
+        self._lock.describe({"queue_pid": os.getpid(), "pid": pid, "host": os.uname().nodename, "since": time.time()})
 
     def release(self) -> None:
         """Close this process's descriptor; the lock goes when the run's process, which shares it, is gone too."""
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
+        self._lock.release()
 
 
 def run_holder(grid: Grid, run: GridRun) -> dict[str, Any] | None:
@@ -256,12 +252,8 @@ class StateFile:
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path.with_name(self.path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
+        with LockFile(self.path.with_name(self.path.name + ".lock")).holding():
             yield
-        finally:
-            os.close(fd)
 
     def _change(self, name: str, change: Callable[[StateRecord | None], StateRecord]) -> StateRecord:
         """Replace run `name`'s record by `change(record)` (None when it has none); the new record."""
@@ -269,8 +261,6 @@ class StateFile:
             records = self.read()
             record = change(records.get(name))
             records[name] = record
-            temporary = self.path.with_name(self.path.name + f".{os.getpid()}.tmp")
             runs = {run: each.to_json() for run, each in records.items()}
-            temporary.write_text(json.dumps({"runs": runs}, indent=2, sort_keys=True) + "\n")
-            os.replace(temporary, self.path)
+            write_bytes_atomically(self.path, (json.dumps({"runs": runs}, indent=2, sort_keys=True) + "\n").encode())
             return record
