@@ -29,6 +29,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from dcrl.core.errors import ConfigError
+from dcrl.core.resume import RESUME_MAY_DIFFER as RESUME_MAY_DIFFER  # the rule `train(resume=True)` applies
+from dcrl.core.resume import Intent, Mode, checked_resume_config, plan_run
 
 if TYPE_CHECKING:
     from dcrl.app.progress import RoundCounts
@@ -43,19 +45,6 @@ LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s"
 
 SERIAL_LOG = "serial.log"
 LAUNCHER_LOG = "launcher.log"
-
-RESUME_MAY_CHANGE = ("schedule.total_env_steps", "device", "ddpg.precision")
-"""What a resumed run may change in its own config.json: a further step budget, the learner's device (checkpoints
-hold host tensors, so a run started on a GPU continues on a CPU) and its precision (checkpoints hold fp32 weights and
-optimizer state whatever the precision was). `dcrl train --resume` takes the flags of these settings only."""
-
-RESUME_MAY_DIFFER = (*RESUME_MAY_CHANGE, "run_dir")
-"""The settings in which the config given to a resume may differ from the run's config.json
-(`dcrl.core.runs.config_differences`): what it may change, and run_dir, where the folder is now (a folder moved or named
-by another path holds the same run). Everything else is the run's own: a resume continues the run that config.json
-describes, so that a serial run resumed computes what one never stopped would have. `dcrl experiment` lets its
-folders differ in torch_threads too (`dcrl.app.experiment.folders.GRID_MAY_DIFFER`): it asks whether a folder holds the
-grid's run, not which config continues it, and its resumes keep the folder's threads."""
 
 
 @dataclass(frozen=True)
@@ -94,7 +83,7 @@ def train(
     runs/<env>-<strategy>-s<seed>-<time> when unset; a folder that holds a run is refused
     (`dcrl.core.runs.RunFolderExistsError`) unless `overwrite` replaces it or `resume` continues it. `resume` continues
     the run in `config.run_dir` with the config in its config.json: pass that one (`dcrl.core.runs.load_run_config`),
-    changing at most `schedule.total_env_steps` and `device`.
+    changing at most `dcrl.core.resume.RESUME_MAY_CHANGE`.
 
     `progress`: the progress table and the run's messages on stdout, a row every `progress_interval` seconds (and a
     row per epoch when serial). Either way logs/ gets every dcrl logger's INFO records: logs/serial.log, or
@@ -125,23 +114,6 @@ def train(
     if serial:
         return _train_serial(config, config.run_dir, resume, overwrite, out, progress_interval)
     return _train_distributed(config, config.run_dir, resume, overwrite, out, progress_interval)
-
-
-def checked_resume_config(config: RunConfig, run_dir: Path) -> RunConfig:
-    """`config`, resolved, if it is the config.json of the run in `run_dir` but for `RESUME_MAY_DIFFER`; else a
-    ConfigError naming each setting that differs, with both values."""
-    from dcrl.core.runs import config_differences, load_run_config
-
-    saved = load_run_config(run_dir)
-    resolved = config.resolved()
-    differences = config_differences(saved, resolved, RESUME_MAY_DIFFER)
-    if differences:
-        raise ConfigError(
-            f"resume continues the run in {run_dir} with its own config.json (dcrl.core.runs.load_run_config); it may "
-            f"change only {', '.join(RESUME_MAY_CHANGE)}, not: "
-            + "; ".join(difference.as_resume_note() for difference in differences)
-        )
-    return dataclasses.replace(resolved, run_dir=run_dir)
 
 
 @contextlib.contextmanager
@@ -195,25 +167,22 @@ def _train_serial_holding(
 ) -> TrainResult:
     from dcrl.app.progress import SERIAL_COLUMNS, ProgressTable, SerialProgress
     from dcrl.app.serial import SerialTrainer
-    from dcrl.core.runs import SERIAL_CHECKPOINT, RunFolder, check_new_run_folder
+    from dcrl.core.runs import RunFolder
 
-    checkpoint = path / "checkpoints" / SERIAL_CHECKPOINT
     # Refused before the trainer builds its envs and networks: a mistake costs no waiting.
-    if resume and not checkpoint.is_file():
-        raise ConfigError(f"{path} has no serial checkpoint ({checkpoint}); was it started without --serial?")
-    if not resume:
-        check_new_run_folder(path, overwrite)
+    plan = plan_run(path, Mode.SERIAL, Intent.asked(resume), overwrite)
+    plan.clear_replaced_run()
     trainer = SerialTrainer(config)
     try:
-        if resume:
+        if plan.resumes:
             try:
-                trainer.resume(checkpoint)
+                trainer.resume(plan.checkpoint)
             except ValueError as error:
                 raise ConfigError(str(error)) from None
             run = RunFolder.resume(path, trainer.config, trainer.env_steps)
             verb = f"resuming at {trainer.env_steps:,d} env steps"
         else:
-            run = RunFolder(path, trainer.config, overwrite=overwrite)
+            run = RunFolder(path, trainer.config, overwrite=plan.overwrites)
             verb = "serial run"
     except BaseException:
         trainer.close()

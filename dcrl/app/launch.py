@@ -35,8 +35,8 @@ from dcrl.app.progress import (
 )
 from dcrl.app.run_view import lost_episodes, newest, per_second, present, rejected, restarts, stalled_seconds
 from dcrl.core.config import RunConfig
-from dcrl.core.errors import ConfigError
-from dcrl.core.runs import LEARNER_CHECKPOINT, check_new_run_folder, default_run_dir, holding_run_folder
+from dcrl.core.resume import Intent, Mode, plan_run
+from dcrl.core.runs import default_run_dir, holding_run_folder
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.services.runtime import PARENT_PID_VARIABLE, Inbox, ServiceRuntime
@@ -196,10 +196,10 @@ class LocalRun:
         self.checkpoint("launches").parent.mkdir(parents=True, exist_ok=True)
         if not resume:
             self.checkpoint("launches").unlink(missing_ok=True)
-        # `--continue`: each service resumes exactly when the folder holds its checkpoint (a new run's holds none,
-        # see check_new_run_folder): on `--resume`, and on every restart after a crash. The learner checkpoints as it
-        # starts, so a restarted learner always continues; a curriculum that crashed before its first epoch has no
-        # checkpoint yet and starts again from empty buffers.
+        # `--continue`: each service resumes exactly when the folder holds its checkpoint (a new run's holds none:
+        # `run_local`'s plan refused or cleared the folder): on `--resume`, and on every restart after a crash. The
+        # learner checkpoints as it starts, so a restarted learner always continues; a curriculum that crashed before
+        # its first epoch has no checkpoint yet and starts again from empty buffers.
         run_dir = ("--run-dir", str(self.path), "--continue")
         commands: dict[str, Callable[[int], list[str]]] = {
             "curriculum": lambda restarts: self.service_command("curriculum", *run_dir),
@@ -243,14 +243,11 @@ def run_local(
     path = path or config.run_dir or default_run_dir(config)
     # One writer per run folder; the services get the lock's descriptor, so it lasts as long as the last of them.
     with holding_run_folder(path) as folder_lock:
-        if resume:
-            if not (path / "checkpoints" / LEARNER_CHECKPOINT).is_file():
-                raise ConfigError(f"--resume: {path} has no {LEARNER_CHECKPOINT} (was it a --serial run?)")
-        else:
-            check_new_run_folder(path, overwrite)  # before the log opens: --overwrite clears logs/
+        plan = plan_run(path, Mode.DISTRIBUTED, Intent.asked(resume), overwrite)
+        plan.clear_replaced_run()  # before the log opens: --overwrite clears logs/
         with record_logs(path / "logs" / LAUNCHER_LOG):
             shown = out if out is not None else sys.stdout
-            return _run_local(config, path, progress_interval, resume, shown, folder_lock)
+            return _run_local(config, path, progress_interval, plan.resumes, shown, folder_lock)
 
 
 def _run_local(

@@ -29,6 +29,7 @@ from dcrl.app.cli.shared_options import (
     fail,
 )
 from dcrl.core.errors import ConfigError
+from dcrl.core.resume import Intent, Mode, plan_run, resumes
 from dcrl.core.settings import DeclaredSetting
 
 ResumeServiceOption = Annotated[
@@ -43,14 +44,11 @@ ContinueOption = Annotated[
 ]
 
 
-def resume_wanted(resume: bool, continue_run: bool, run_dir: Path | None, checkpoint: str) -> bool:
-    """--resume as given, or with --continue whether the run folder holds the service's checkpoint."""
+def asked_intent(resume: bool, continue_run: bool, run_dir: Path | None) -> Intent:
+    """What --resume and --continue ask of a service (--resume first); either needs --run-dir."""
     if (resume or continue_run) and run_dir is None:
         raise fail("--resume and --continue need --run-dir: the run folder that holds the checkpoint")
-    if continue_run:
-        assert run_dir is not None
-        return (run_dir / "checkpoints" / checkpoint).is_file()
-    return resume
+    return Intent.asked(resume, continue_run)
 
 
 def session_config(
@@ -141,30 +139,29 @@ def learner(
 ) -> None:
     """The DDPG + HER learner: takes episodes, trains at the samples-per-insert ratio, broadcasts weights,
     evaluates every epoch and writes the run folder."""
-    from dcrl.core.runs import LEARNER_CHECKPOINT, RunFolder, default_run_dir, holding_run_folder
+    from dcrl.core.runs import RunFolder, default_run_dir, holding_run_folder
     from dcrl.services.learner.service import run_learner
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
     given = given_settings(ctx)
     run_dir = given_run_dir(given)
-    resume = resume_wanted(resume, continue_run, run_dir, LEARNER_CHECKPOINT)
-    config, keys, session = service_setup(service, given, run_dir if resume else None)
+    intent = asked_intent(resume, continue_run, run_dir)
+    resuming = run_dir is not None and resumes(run_dir, Mode.LEARNER, intent)
+    config, keys, session = service_setup(service, given, run_dir if resuming else None)
     path = run_dir or config.run_dir or default_run_dir(config)
     state = None
     with contextlib.ExitStack() as held:
         try:
             # One learner per folder, however it was started: a second one would interleave its checkpoints.
             held.enter_context(holding_run_folder(path, "learner"))
-            if resume:
+            plan = plan_run(path, Mode.LEARNER, intent, overwrite)
+            if plan.resumes:
                 from dcrl.core.checkpoint import load_checkpoint
 
-                checkpoint = path / "checkpoints" / LEARNER_CHECKPOINT
-                if not checkpoint.is_file():
-                    raise ConfigError(f"--resume: {path} has no learner checkpoint ({checkpoint})")
-                state = load_checkpoint(checkpoint)  # once: the service resumes from this state
+                state = load_checkpoint(plan.checkpoint)  # once: the service resumes from this state
                 folder = RunFolder.resume(path, config, int(state["env_steps"]))
             else:
-                folder = RunFolder(path, config, overwrite=overwrite)
+                folder = RunFolder(path, config, overwrite=plan.overwrites)
         except ConfigError as error:
             raise fail(str(error)) from None
         held.callback(folder.close)
@@ -183,23 +180,25 @@ def curriculum(
     """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change.
 
     It keeps a checkpoint only where --run-dir says (a run folder named by --config alone is the learner's)."""
-    from dcrl.core.runs import CURRICULUM_CHECKPOINT, holding_run_folder
+    from dcrl.core.runs import holding_run_folder
     from dcrl.services.curriculum.service import run_curriculum
     from dcrl.services.runtime import ServiceRuntime, install_signal_handlers
 
     given = given_settings(ctx)
     run_dir = given_run_dir(given)
-    resume = resume_wanted(resume, continue_run, run_dir, CURRICULUM_CHECKPOINT)
-    config, keys, session = service_setup(service, given, run_dir if resume else None)
+    intent = asked_intent(resume, continue_run, run_dir)
+    resuming = run_dir is not None and resumes(run_dir, Mode.CURRICULUM, intent)
+    config, keys, session = service_setup(service, given, run_dir if resuming else None)
     with contextlib.ExitStack() as held:
         if run_dir is not None:
             try:  # one curriculum per folder: a second one would interleave its checkpoints
                 held.enter_context(holding_run_folder(run_dir, "curriculum"))
+                resuming = plan_run(run_dir, Mode.CURRICULUM, intent).resumes
             except ConfigError as error:
                 raise fail(str(error)) from None
         with ServiceRuntime("curriculum", "0", keys, session) as runtime:
             install_signal_handlers(runtime.request_stop)
-            run_curriculum(config, runtime, run_dir, resume=resume)
+            run_curriculum(config, runtime, run_dir, resume=resuming)
 
 
 @takes_config

@@ -4,17 +4,15 @@ can train on."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
 from dcrl.app import api
 from dcrl.app.cli.config_flags import as_overrides, build_config, given_settings, takes_config
 from dcrl.app.cli.shared_options import ConfigFile, fail
-from dcrl.core.config import RunConfig
 from dcrl.core.errors import ConfigError
-from dcrl.core.presets import merge_settings
-from dcrl.core.runs import LEARNER_CHECKPOINT, SERIAL_CHECKPOINT, trained_serially
+from dcrl.core.resume import Intent, Mode, plan_run, refuse_resume_flags, resumed_config, trained_mode
 
 
 @takes_config
@@ -60,31 +58,20 @@ def train(
     or SIGTERM stopped it (with a checkpoint: continue with --resume), 1 when a service stopped for good.
     """
     given = given_settings(ctx)
-    if serial is None:  # not given: a resumed run goes on the way it was trained, a new one distributed
-        serial = resume is not None and trained_serially(resume)
-    if resume is not None:
-        refused = [entry.flag for name, (entry, _) in given.items() if name not in RESUME_MAY_CHANGE]
-        if config_file is not None:
-            refused.append("--config")
-        if overwrite:
-            refused.append("--overwrite")
-        if refused:
-            raise fail(
-                f"--resume continues a run with its own config.json; it takes only --steps, --device and --precision, "
-                f"not {refused}"
-            )
     try:
         if resume is not None:
+            given_options = {"--config": config_file is not None, "--overwrite": overwrite}
+            refuse_resume_flags(
+                {name: entry.flag for name, (entry, _) in given.items()},
+                [option for option, is_given in given_options.items() if is_given],
+            )
             config = resumed_config(resume, as_overrides(given))
-            # Neither mode's own refusal fits a folder without any checkpoint (each asks about the other mode).
-            checkpoints = resume / "checkpoints"
-            if not any((checkpoints / name).is_file() for name in (SERIAL_CHECKPOINT, LEARNER_CHECKPOINT)):
-                raise ConfigError(
-                    f"--resume: {resume}/checkpoints holds no checkpoint to continue from ({SERIAL_CHECKPOINT} of a "
-                    f"serial run, {LEARNER_CHECKPOINT} of a distributed one; a run that ended before its first has "
-                    "none): start it again with --overwrite"
-                )
+            # The run as it was trained: refuses a folder without any checkpoint. --serial given asks for the serial
+            # one, and api.train's own plan refuses a folder that lacks it.
+            as_trained = plan_run(resume, trained_mode(resume), Intent.RESUME)
+            serial = as_trained.mode is Mode.SERIAL if serial is None else serial
         else:
+            serial = bool(serial)  # not given: a new run is distributed
             config = build_config(config_file, as_overrides(given), actors_share_machine=not serial)
     except ConfigError as error:
         raise fail(str(error)) from None
@@ -98,20 +85,6 @@ def train(
         raise typer.Exit(code=1) from None  # the launcher said which service, and where its logs are
     if result.stopped:
         raise typer.Exit(code=130)
-
-
-RESUME_MAY_CHANGE = api.RESUME_MAY_CHANGE
-"""What --resume takes on top of the run's own config.json: a further step budget, the learner's device and its
-precision; the API's rule (`dcrl.app.api.train(..., resume=True)` checks it again)."""
-
-
-def resumed_config(run_dir: Path, overrides: dict[str, Any]) -> RunConfig:
-    """The config of the run in `run_dir`, with `overrides` (config.json's layout, `RESUME_MAY_CHANGE`) on top."""
-    from dcrl.core.runs import load_run_config
-
-    data = merge_settings(load_run_config(run_dir).to_dict(), overrides)
-    data["run_dir"] = str(run_dir)
-    return RunConfig.from_dict(data).resolved()
 
 
 def envs() -> None:

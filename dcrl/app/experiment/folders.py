@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dcrl.app.api import RESUME_MAY_DIFFER
 from dcrl.core.config import RunConfig
 from dcrl.core.errors import ConfigError
+from dcrl.core.resume import RESUME_MAY_DIFFER
 
 
 class Action(enum.StrEnum):
@@ -121,8 +121,9 @@ class Decision:
 
 GRID_MAY_DIFFER = (*RESUME_MAY_DIFFER, "torch_threads")
 """The settings in which a folder's config.json may differ from the grid's config of its run and still hold that run
-(`dcrl.core.runs.config_differences`): what a resume may change or find elsewhere (`dcrl.app.api.RESUME_MAY_DIFFER`: the
-budget moves with the grid, the device may change, the folder may have moved), and unlike a resume, torch_threads.
+(`dcrl.core.runs.config_differences`): what a resume may change or find elsewhere
+(`dcrl.core.resume.RESUME_MAY_DIFFER`: the budget moves with the grid, the device may change, the folder may have
+moved), and unlike a resume, torch_threads.
 The queue gives a new run threads by how many runs share the machine (`threads_per_run`), so the folder of a run
 started 4 at a time holds other threads than a queue run 2 at a time, or the grid's automatic ones, would give it;
 threads say how fast a run goes, not what it learns, and the queue's resume (`train_command`) keeps the folder's."""
