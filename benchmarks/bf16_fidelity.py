@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import save
 
 from dcrl.core.agent.networks import MAX_ACTION, MLP
 from dcrl.core.config import RunConfig
@@ -151,15 +152,7 @@ def gradients(ddpg: DDPG, batch: TensorBatch, variant: Variant) -> tuple[torch.T
 def step(ddpg: DDPG, batch: TensorBatch, variant: Variant) -> None:
     """One gradient step as `DDPG.train_step` takes it (both optimizers, the target update when due)."""
     _, _, critic_loss, actor_loss = losses(ddpg, batch, variant)
-    ddpg.critic_optimizer.zero_grad(set_to_none=True)
-    critic_loss.backward()
-    ddpg.actor_optimizer.zero_grad(set_to_none=True)
-    actor_loss.backward(inputs=ddpg._actor_parameters)
-    ddpg.critic_optimizer.step()
-    ddpg.actor_optimizer.step()
-    ddpg.updates += 1
-    if ddpg.updates % ddpg.target_update_interval == 0:
-        ddpg.update_target_networks()
+    ddpg.apply_losses(critic_loss, actor_loss)
 
 
 def as_fp64(ddpg: DDPG) -> DDPG:
@@ -288,9 +281,7 @@ def main() -> None:
     drift(learner, args.steps, args.probes, out)
     report = "\n".join(out)
     print(report)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(f"$ python {' '.join(sys.argv)}\n\n{report}\n")
+    save(args.out, f"$ python {' '.join(sys.argv)}\n\n{report}")
 
 
 if __name__ == "__main__":

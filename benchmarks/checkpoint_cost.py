@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import save
 
 from dcrl.core.checkpoint import load_checkpoint, save_atomically
 from dcrl.core.config import RunConfig
@@ -161,9 +162,7 @@ def main() -> None:
     }
     text = json.dumps(result, indent=2)
     print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    save(args.out, text)
 
 
 if __name__ == "__main__":

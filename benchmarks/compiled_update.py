@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import save
 
 from dcrl.core.config import DDPGConfig
 from dcrl.core.device import Precision
@@ -64,9 +65,7 @@ def main() -> None:
     ratio = statistics.median(e / c for e, c in zip(seconds["eager"], seconds["compiled"], strict=True))
     lines.append(f"compiled / eager update rate: {ratio:.2f}")
     print("\n".join(lines))
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text("\n".join(lines) + "\n")
+    save(args.out, "\n".join(lines))
 
 
 if __name__ == "__main__":

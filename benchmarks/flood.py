@@ -17,18 +17,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
+from common import StatusBoard, resting_episode
 
 from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
-from dcrl.core.data import Episode
 from dcrl.core.envs import TASKS
-from dcrl.protocol import Keys, decode_status, encode_episode
+from dcrl.protocol import Keys, encode_episode
 from dcrl.protocol.session import SessionConfig, open_session
 
 ROGUE_ID = 987_654
@@ -42,23 +40,8 @@ def rss_mib(pid: int) -> float:
 
 
 def rogue_episode(env_id: str, actor_id: int, sequence: int) -> bytes:
-    task = TASKS[env_id]
-    steps = task.max_episode_steps
     goal = np.array([1.3, 0.75, 0.5], np.float32)
-    return encode_episode(
-        Episode(
-            observation=np.zeros((steps + 1, task.observation_dim), np.float32),
-            achieved_goal=np.tile(goal, (steps + 1, 1)),
-            action=np.zeros((steps, task.action_dim), np.float32),
-            goal=goal,
-            desired_goal=goal,
-            success=False,
-            exploration=False,
-            policy_version=0,
-            actor_id=actor_id,
-            sequence=sequence,
-        )
-    )
+    return encode_episode(resting_episode(TASKS[env_id], goal, policy_version=0, actor_id=actor_id, sequence=sequence))
 
 
 def main() -> None:
@@ -74,28 +57,22 @@ def main() -> None:
     local = LocalRun(config, args.out / f"run-{args.target}", log_level="error")
     local.start()
     keys = Keys(local.run)
-    statuses: dict[tuple[str, str], dict[str, float]] = {}
-    lock = threading.Lock()
-
-    def on_status(sample: zenoh.Sample) -> None:
-        status = decode_status(sample.payload.to_bytes())
-        with lock:
-            statuses[(status.service, status.instance)] = status.counters
+    board = StatusBoard()
 
     def snapshot() -> dict[str, float]:
-        with lock:
-            actors = [c for (name, _), c in statuses.items() if name == "actor"]
-            learner = next((c for (name, _), c in statuses.items() if name == "learner"), {})
-            return {
-                "time": time.monotonic(),
-                "actor_episodes": sum(c.get("episodes", 0.0) for c in actors),
-                "actor_written_off": sum(c.get("episodes_written_off", 0.0) for c in actors),
-                "learner_episodes": learner.get("episodes", 0.0),
-                "learner_lost": learner.get("episodes_lost", 0.0),
-                "overflowed": learner.get("overflowed", 0.0),
-                "samples_per_insert": learner.get("samples_per_insert", 0.0),
-                "rss_mib": rss_mib(local.pids()["learner"]),
-            }
+        statuses = board.copy()
+        actors = [c for (name, _), c in statuses.items() if name == "actor"]
+        learner = next((c for (name, _), c in statuses.items() if name == "learner"), {})
+        return {
+            "time": time.monotonic(),
+            "actor_episodes": sum(c.get("episodes", 0.0) for c in actors),
+            "actor_written_off": sum(c.get("episodes_written_off", 0.0) for c in actors),
+            "learner_episodes": learner.get("episodes", 0.0),
+            "learner_lost": learner.get("episodes_lost", 0.0),
+            "overflowed": learner.get("overflowed", 0.0),
+            "samples_per_insert": learner.get("samples_per_insert", 0.0),
+            "rss_mib": rss_mib(local.pids()["learner"]),
+        }
 
     def wait(seconds: float) -> None:
         deadline = time.monotonic() + seconds
@@ -106,7 +83,7 @@ def main() -> None:
     phases: dict[str, dict[str, float]] = {}
     try:
         with open_session(SessionConfig(loopback_port=local.port)) as session:
-            subscriber = session.declare_subscriber(keys.all_status, on_status)
+            subscriber = session.declare_subscriber(keys.all_status, board.on_status)
             while snapshot()["learner_episodes"] < 40:
                 wait(1.0)
             start = snapshot()

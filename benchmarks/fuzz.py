@@ -20,23 +20,22 @@ from __future__ import annotations
 import argparse
 import json
 import random
-import threading
 import time
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import zenoh
+from common import StatusBoard, resting_episode
 
 from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
-from dcrl.core.data import CurriculumState, DensityGoals, Episode, NormalizerStats, PolicySnapshot, TestResult
+from dcrl.core.data import CurriculumState, DensityGoals, NormalizerStats, PolicySnapshot, TestResult
 from dcrl.core.envs import TASKS
 from dcrl.protocol import (
     Credits,
     Keys,
     Stop,
-    decode_status,
     encode_credits,
     encode_curriculum,
     encode_episode,
@@ -52,22 +51,10 @@ COUNTED = ("rejected", "superseded", "overflowed")
 def valid_payloads(env_id: str) -> dict[str, bytes]:
     """One valid message per kind, for the mutations to start from."""
     task = TASKS[env_id]
-    steps = task.max_episode_steps
     stats = NormalizerStats(np.zeros(task.observation_dim, np.float32), np.ones(task.observation_dim, np.float32))
     goal_stats = NormalizerStats(np.zeros(task.goal_dim, np.float32), np.ones(task.goal_dim, np.float32))
     goal = np.array([1.3, 0.7, 0.5], np.float32)
-    episode = Episode(
-        observation=np.zeros((steps + 1, task.observation_dim), np.float32),
-        achieved_goal=np.tile(goal, (steps + 1, 1)),
-        action=np.zeros((steps, task.action_dim), np.float32),
-        goal=goal,
-        desired_goal=goal,
-        success=False,
-        exploration=False,
-        policy_version=1,
-        actor_id=0,
-        sequence=1,
-    )
+    episode = resting_episode(task, goal, policy_version=1, actor_id=0, sequence=1)
     weights = {"net.0.weight": np.zeros((4, 4), np.float32)}
     return {
         "episode": encode_episode(episode),
@@ -134,22 +121,15 @@ def main() -> None:
         keys.credits: ("credits", {"actor": 2}),
         keys.stop: ("stop", {"actor": 2, "learner": 1, "curriculum": 1}),
     }
-    statuses: dict[tuple[str, str], dict[str, float]] = {}
-    lock = threading.Lock()
-
-    def on_status(sample: zenoh.Sample) -> None:
-        status = decode_status(sample.payload.to_bytes())
-        with lock:
-            statuses[(status.service, status.instance)] = status.counters
+    board = StatusBoard()
 
     def totals(service: str) -> dict[str, float]:
-        with lock:
-            return counters(statuses, service)
+        return counters(board.copy(), service)
 
     results: dict[str, object] = {}
     try:
         with open_session(SessionConfig(loopback_port=local.port)) as session:
-            subscriber = session.declare_subscriber(keys.all_status, on_status)
+            subscriber = session.declare_subscriber(keys.all_status, board.on_status)
 
             def settle(seconds: float) -> dict[str, dict[str, float]]:
                 deadline = time.monotonic() + seconds

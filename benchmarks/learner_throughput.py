@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import save
 
 from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig
 from dcrl.core.data import Episode
@@ -364,9 +365,7 @@ def main() -> None:
                     label = "update_many" if name == full else "bare loop"
                     out(f"{precision} / {reference} {label}, {threads} thread(s): {speedup:.2f}")
     out(f"load average at end (1, 5, 15 min): {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text("\n".join(out.lines) + "\n")
+    save(args.out, "\n".join(out.lines))
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import argparse
 import multiprocessing
 import time
 from pathlib import Path
+from typing import Any
 
 from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
@@ -21,6 +22,14 @@ from dcrl.core.config import RunConfig
 from dcrl.protocol import Keys, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.services.runtime import Inbox, ServiceRuntime
+
+
+def unlimited_settings(env: str, actors: int) -> dict[str, Any]:
+    """`dcrl train`'s settings for `actors` actors on `env` with the rate limit lifted (0.001 samples per insert) and
+    no test in sight: the learner never holds the actors back, so the env steps it inserts are what the pipeline
+    lets through, not its training speed."""
+    schedule = {"total_env_steps": 100_000_000, "samples_per_insert": 0.001, "eval_every_env_steps": 100_000_000}
+    return {"env_id": env, "actor": {"n_actors": actors}, "schedule": schedule}
 
 
 def raw_actor(config: RunConfig, actor_id: int, seconds: float, results: multiprocessing.Queue) -> None:
@@ -96,18 +105,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=float, default=15.0)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/pipeline"))
     args = parser.parse_args()
-    config = build_config(
-        None,
-        {
-            "env_id": args.env,
-            "actor": {"n_actors": args.actors},
-            "schedule": {
-                "total_env_steps": 100_000_000,
-                "samples_per_insert": 0.001,
-                "eval_every_env_steps": 100_000_000,
-            },
-        },
-    )
+    config = build_config(None, unlimited_settings(args.env, args.actors))
     raw = raw_rate(config, args.actors, args.seconds)
     through_zenoh, rejected = pipeline_rate(config, args.seconds, args.warmup, args.out)
     print(f"{args.env}, {args.actors} actor processes, {args.seconds:.0f} s each phase")

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from common import save
 
 from dcrl.core.data import Episode
 from dcrl.core.envs import task_spec
@@ -71,9 +72,7 @@ def main() -> None:
             f"(their rows: {stored_bytes / 2**20:,.0f} MiB)"
         )
     print("\n".join(lines))
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text("\n".join(lines) + "\n")
+    save(args.out, "\n".join(lines))
 
 
 if __name__ == "__main__":

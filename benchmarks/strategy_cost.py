@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from dcrl.core import seeding
-from dcrl.core.agent.goals import make_goal_selector
+from dcrl.core.agent.goals import EpisodeStart, make_goal_selector
 from dcrl.core.agent.policy import Policy
 from dcrl.core.agent.rollout import ExplorationNoise, run_episode
 from dcrl.core.config import RunConfig, Strategy
@@ -92,7 +92,7 @@ class Pipeline:
         state = self.curriculum.state()
         started = time.perf_counter()
         for episode in episodes:
-            self.selector.choose(episode.observation[0], episode.desired_goal, state, policy, self.rng)
+            self.selector.choose(EpisodeStart(episode.observation[0], episode.desired_goal, state, policy), self.rng)
         self.seconds["selection"] += time.perf_counter() - started
 
         started = time.perf_counter()

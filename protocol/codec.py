@@ -13,7 +13,8 @@ are in `protocol/fields.py`, the curriculum's payloads in `protocol/payloads.py`
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -123,6 +124,7 @@ MESSAGE_FIELDS: dict[MessageKind, dict[str, FieldEncoder]] = {
 name of the message's type (`Episode`, `PolicySnapshot`, ...); the decoder of the kind accepts exactly these."""
 
 _EPISODE_ARRAY_RANKS = {"observation": 2, "achieved_goal": 2, "action": 2, "goal": 1, "desired_goal": 1}
+_EPISODE_COUNTS = ("policy_version", "policy_incarnation", "actor_id", "sequence")
 _STATS_FIELDS = frozenset({"mean", "std"})
 
 
@@ -133,36 +135,15 @@ def _encode(kind: MessageKind, message: Any) -> bytes:
     return pack(kind, encode_fields(message, MESSAGE_FIELDS[kind], kind.value))
 
 
-def encode_episode(episode: Episode) -> bytes:
-    return _encode(MessageKind.EPISODE, episode)
-
-
-def encode_policy(snapshot: PolicySnapshot) -> bytes:
-    return _encode(MessageKind.POLICY, snapshot)
-
-
-def encode_curriculum(state: CurriculumState) -> bytes:
-    return _encode(MessageKind.CURRICULUM, state)
-
-
-def encode_test_result(result: TestResult) -> bytes:
-    return _encode(MessageKind.TEST_RESULT, result)
-
-
-def encode_status(status: Status) -> bytes:
-    return _encode(MessageKind.STATUS, status)
-
-
-def encode_metrics(metrics: Metrics) -> bytes:
-    return _encode(MessageKind.METRICS, metrics)
-
-
-def encode_stop(stop: Stop) -> bytes:
-    return _encode(MessageKind.STOP, stop)
-
-
-def encode_credits(credits: Credits) -> bytes:
-    return _encode(MessageKind.CREDITS, credits)
+encode_episode: Callable[[Episode], bytes] = partial(_encode, MessageKind.EPISODE)
+encode_policy: Callable[[PolicySnapshot], bytes] = partial(_encode, MessageKind.POLICY)
+encode_curriculum: Callable[[CurriculumState], bytes] = partial(_encode, MessageKind.CURRICULUM)
+encode_test_result: Callable[[TestResult], bytes] = partial(_encode, MessageKind.TEST_RESULT)
+encode_status: Callable[[Status], bytes] = partial(_encode, MessageKind.STATUS)
+encode_metrics: Callable[[Metrics], bytes] = partial(_encode, MessageKind.METRICS)
+encode_stop: Callable[[Stop], bytes] = partial(_encode, MessageKind.STOP)
+encode_credits: Callable[[Credits], bytes] = partial(_encode, MessageKind.CREDITS)
+"""One encoder per message kind: the kind's envelope, then the message's `MESSAGE_FIELDS` in wire order."""
 
 
 # ----------------------------------------------------------------------------------------------------- decoders
@@ -178,23 +159,13 @@ def decode_episode(payload: bytes, task: TaskSpec, limits: Limits = DEFAULT_LIMI
     fields = _open(payload, MessageKind.EPISODE, limits)
     # Arrays first with their rank only: the Episode type checks how their shapes agree, `_check_episode_fits`
     # whether they are the task's, each once.
-    arrays = {name: read_array(fields, name, (None,) * rank, limits) for name, rank in _EPISODE_ARRAY_RANKS.items()}
-    success = read_boolean(fields, "episode", "success")
-    exploration = read_boolean(fields, "episode", "exploration")
-    policy_version = read_integer(fields, "episode", "policy_version", minimum=0)
-    policy_incarnation = read_integer(fields, "episode", "policy_incarnation", minimum=0)
-    actor_id = read_integer(fields, "episode", "actor_id", minimum=0)
-    sequence = read_integer(fields, "episode", "sequence", minimum=0)
+    values: dict[str, Any] = {
+        name: read_array(fields, name, (None,) * rank, limits) for name, rank in _EPISODE_ARRAY_RANKS.items()
+    }
+    values |= {name: read_boolean(fields, "episode", name) for name in ("success", "exploration")}
+    values |= {name: read_integer(fields, "episode", name, minimum=0) for name in _EPISODE_COUNTS}
     try:
-        episode = Episode(
-            **arrays,
-            success=success,
-            exploration=exploration,
-            policy_version=policy_version,
-            policy_incarnation=policy_incarnation,
-            actor_id=actor_id,
-            sequence=sequence,
-        )
+        episode = Episode(**values)
     except ValueError as error:
         # The arrays are finite float32 of the right ranks already: what the type can still refuse is their shapes.
         raise InvalidArrayError(str(error)) from None

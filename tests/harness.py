@@ -1,5 +1,6 @@
 """Processes for the tests: `ProcessOwner` starts and always kills them; `Services` and `Monitor` run real dcrl
-services over loopback Zenoh for the multi-process tests.
+services over loopback Zenoh for the multi-process tests; `quick_config` is the run they start most, `still_episode`
+an episode for tests that only carry one, `import_script` a module of scripts/ or benchmarks/.
 
 Every process a test starts goes through a `ProcessOwner` (the `processes` fixture, or `with ProcessOwner()`): each
 in a session and process group of its own, and on teardown, passed or failed, every group is sent SIGTERM, then
@@ -10,6 +11,7 @@ minutes, for a loaded machine, so that a failing test fails instead of hanging.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import os
 import queue
@@ -21,17 +23,70 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Any, TypeVar
 
+import numpy as np
 import zenoh
 
 from dcrl.app.launch import free_loopback_port
-from dcrl.core.config import RunConfig
+from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.data import Episode
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig, open_session
 from dcrl.services.runtime import PARENT_PID_VARIABLE
 
 T = TypeVar("T")
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+
+
+def import_script(folder: str, name: str) -> ModuleType:
+    """`<folder>/<name>.py` of this repository (scripts/ and benchmarks/ are no packages) as the module `name`; its
+    folder joins sys.path, so that it imports its neighbours as it does when run."""
+    path = str(REPOSITORY / folder)
+    if path not in sys.path:
+        sys.path.append(path)
+    return importlib.import_module(name)
+
+
+# --- what the tests run --------------------------------------------------------------------------------------------
+
+QUICK_SCHEDULE: dict[str, Any] = {
+    "total_env_steps": 1_000_000,
+    "samples_per_insert": 8.0,
+    "eval_every_env_steps": 2000,
+    "eval_episodes": 3,
+    "broadcast_every_updates": 10,
+}
+"""The schedule of `quick_config`: a low samples-per-insert ratio, frequent tests and broadcasts."""
+
+
+def quick_config(seed: int = 3, alpha: float = 0.5, **schedule: Any) -> RunConfig:
+    """FetchReach with `QUICK_SCHEDULE` and refits every 2 episodes: a run whose services are under way in seconds;
+    `schedule` replaces settings of the schedule."""
+    return RunConfig(
+        env_id="FetchReach-v4",
+        seed=seed,
+        curriculum=CurriculumConfig(alpha=alpha, refit_every_episodes=2),
+        schedule=ScheduleConfig(**{**QUICK_SCHEDULE, **schedule}),
+    )
+
+
+def still_episode(observation_dim: int, action_dim: int, steps: int = 2, goal_dim: int = 3, **fields: Any) -> Episode:
+    """An episode of `steps` steps in which nothing moves: every observation, action and goal zero, no success, no
+    exploration, policy version 0; `fields` replace any of the Episode's fields."""
+    zeros = {
+        "observation": np.zeros((steps + 1, observation_dim), np.float32),
+        "achieved_goal": np.zeros((steps + 1, goal_dim), np.float32),
+        "action": np.zeros((steps, action_dim), np.float32),
+        "goal": np.zeros(goal_dim, np.float32),
+        "desired_goal": np.zeros(goal_dim, np.float32),
+    }
+    return Episode(**{**zeros, "success": False, "exploration": False, "policy_version": 0, **fields})
+
+
+# --- processes -----------------------------------------------------------------------------------------------------
 
 
 def _stat(pid: int) -> list[str] | None:

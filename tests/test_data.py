@@ -15,16 +15,13 @@ from hypothesis import strategies as st
 
 from dcrl.core.data import Episode, NormalizerStats
 
+from .harness import still_episode
+
 
 def episode(steps: int = 2, observation_dim: int = 4, goal_dim: int = 3, action_dim: int = 2, **arrays) -> Episode:
-    fields = {
-        "observation": np.zeros((steps + 1, observation_dim), np.float32),
-        "achieved_goal": np.zeros((steps + 1, goal_dim), np.float32),
-        "action": np.zeros((steps, action_dim), np.float32),
-        "goal": np.zeros(goal_dim, np.float32),
-        "desired_goal": np.ones(goal_dim, np.float32),
-    }
-    return Episode(**(fields | arrays), success=False, exploration=False, policy_version=0)
+    return still_episode(
+        observation_dim, action_dim, steps, goal_dim, **{"desired_goal": np.ones(goal_dim, np.float32), **arrays}
+    )
 
 
 def test_a_consistent_episode_of_any_dimensions_is_built():

@@ -4,27 +4,13 @@ delay after it was sent, each way; half closes pass through; a refused target cl
 from __future__ import annotations
 
 import asyncio
-import importlib.util
-import sys
 import time
-from pathlib import Path
-from types import ModuleType
 
 import pytest
 
+from .harness import import_script
 
-def load(name: str) -> ModuleType:
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up here
-    spec.loader.exec_module(module)
-    return module
-
-
-delay_proxy = load("delay_proxy")
+delay_proxy = import_script("scripts", "delay_proxy")
 
 
 async def echo_server() -> asyncio.Server:

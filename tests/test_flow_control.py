@@ -12,20 +12,11 @@ from dcrl.services.actor.service import CreditWindow
 from dcrl.services.learner.ledger import EpisodeLedger
 from dcrl.services.runtime import KeyedInbox, Received
 
+from .harness import still_episode
+
 
 def episode(actor_id: int, sequence: int) -> Episode:
-    return Episode(
-        observation=np.zeros((3, 2), np.float32),
-        achieved_goal=np.zeros((3, 3), np.float32),
-        action=np.zeros((2, 1), np.float32),
-        goal=np.zeros(3, np.float32),
-        desired_goal=np.zeros(3, np.float32),
-        success=False,
-        exploration=False,
-        policy_version=1,
-        actor_id=actor_id,
-        sequence=sequence,
-    )
+    return still_episode(observation_dim=2, action_dim=1, policy_version=1, actor_id=actor_id, sequence=sequence)
 
 
 # ------------------------------------------------------------------------------------------- the actor's window

@@ -4,9 +4,9 @@ a network has.
 The hosts (scripts/netns_hosts.py) are `router`, `learner` (the learner and the curriculum), `actor0` and `actor1`
 (one actor each) and `monitor` (a recorder of every status, and `dcrl status`), each a namespace with its own
 address on one switch. `dcrl secure init` names the router's address in its certificate; every service is started
-with `ip netns exec <host>` and the role config of its own (benchmarks/network_hosts.py `Deployment`). FetchReach-v4
-with the demo's settings (single-worker preset, a test every 1,000 env steps) reaches 0.9 test success as the
-embedded run does; then, with the run going on:
+with `ip netns exec <host>` and the role config of its own (benchmarks/network_deployment.py `Deployment`).
+FetchReach-v4 with the demo's settings (single-worker preset, a test every 1,000 env steps) reaches 0.9 test success
+as the embedded run does; then, with the run going on:
 
 (a) actor 1's host is off the network for 30 s (its switch port down: packets dropped, no error anywhere), pulled
     (most likely) while the actor plays an episode, and comes back: the actor rejoins, the learner never stalls
@@ -27,36 +27,20 @@ module ends, passed or failed (checked), and every process is killed before.
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import pytest
 
-from .harness import ProcessOwner, descendants, wait_until
+from .harness import ProcessOwner, descendants, import_script, wait_until
 
-
-def load_benchmark(name: str) -> ModuleType:
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(
-        name, Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-network_hosts = load_benchmark("network_hosts")
-netns_hosts = network_hosts.netns_hosts
+network_deployment = import_script("benchmarks", "network_deployment")
+netns_hosts = network_deployment.netns_hosts
 
 REASON = netns_hosts.unavailable()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"hosts on a network: {REASON}")
@@ -78,7 +62,7 @@ def training_config() -> Any:
         "actor": {"n_actors": 2},
         "schedule": {"total_env_steps": 200_000, "eval_every_env_steps": 1000},
     }
-    return network_hosts.run_config(settings, preset="single-worker", actors_share_machine=True)
+    return network_deployment.run_config(settings, preset="single-worker", actors_share_machine=True)
 
 
 @dataclass
@@ -199,18 +183,19 @@ def net(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Net]:
     for prefix in netns_hosts.stale_prefixes():  # left by an earlier run killed with SIGKILL: its process is gone
         netns_hosts.delete_prefix(prefix)
     folder = tmp_path_factory.mktemp("netns")
-    hosts = netns_hosts.Hosts(network_hosts.HOSTS)
+    hosts = netns_hosts.Hosts(network_deployment.HOSTS)
     try:
         # Leaving: the processes are killed first (ProcessOwner), then every namespace is deleted (Hosts).
         with hosts, ProcessOwner() as owner:
-            deployment = network_hosts.Deployment(hosts, folder, owner.start)
+            deployment = network_deployment.Deployment(hosts, folder, owner.start)
             deployment.secure()
             deployment.write_config(training_config())
             deployment.start_router()
             deployment.start_recorder()
             net = Net(hosts, deployment, folder)
             deployment.start_services(folder / "run")
-            net.note(f"hosts {', '.join(f'{h}={hosts.address(h)}' for h in network_hosts.HOSTS)}; services started")
+            addresses = ", ".join(f"{h}={hosts.address(h)}" for h in network_deployment.HOSTS)
+            net.note(f"hosts {addresses}; services started")
             yield net
             print("\n".join(["", "--- hosts on a network", *net.notes]), flush=True)
     finally:
@@ -225,7 +210,7 @@ def test_the_secured_run_across_the_hosts_reaches_0_9(net: Net) -> None:
     run_dir = net.folder / "run"
 
     def reached() -> dict[str, float] | None:
-        return next((row for row in network_hosts.metrics_rows(run_dir) if row["test_success"] >= TARGET), None)
+        return next((row for row in network_deployment.metrics_rows(run_dir) if row["test_success"] >= TARGET), None)
 
     first = net.wait(f"test success {TARGET}", reached, 900)
     net.note(
@@ -233,7 +218,7 @@ def test_the_secured_run_across_the_hosts_reaches_0_9(net: Net) -> None:
         f"{time.time() - net.started:.0f} s after the services started"
     )
     # The learning curve in env steps does not depend on the transport: the demo reaches 0.9 within its 6,000.
-    assert first["env_steps"] <= 6000, network_hosts.metrics_rows(run_dir)
+    assert first["env_steps"] <= 6000, network_deployment.metrics_rows(run_dir)
     # Each service runs on its own host.
     for name, host in (("learner", "learner"), ("curriculum", "learner"), ("actor0", "actor0"), ("actor1", "actor1")):
         pid = net.deployment.processes[name].pid
@@ -413,7 +398,7 @@ def test_the_learner_host_cut_off_mid_broadcast(net: Net) -> None:
 @pytest.mark.slow
 @pytest.mark.process
 def test_every_service_stops_cleanly_after_the_faults(net: Net) -> None:
-    rows = network_hosts.metrics_rows(net.folder / "run")
+    rows = network_deployment.metrics_rows(net.folder / "run")
     tests = ", ".join(f"{row['test_success']:.1f}" for row in rows)
     codes = net.deployment.interrupt(list(SERVICES))
     assert codes == dict.fromkeys(SERVICES, 0), f"{codes}\n{net.deployment.log_tails()}"

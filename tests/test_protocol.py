@@ -82,7 +82,7 @@ from dcrl.protocol.codec import MESSAGE_FIELDS
 from dcrl.protocol.fields import NAME_PATTERN, VALUE_NAME_PATTERN
 from dcrl.protocol.payloads import PAYLOAD_TYPES
 
-from .harness import ProcessOwner, wait_until
+from .harness import ProcessOwner, still_episode, wait_until
 
 # A small task keeps hypothesis fast; the real Fetch spec is exercised by the fixed-example tests.
 TASK = TaskSpec(
@@ -233,52 +233,26 @@ def assert_same(decoded: Any, original: Any) -> None:
 # ------------------------------------------------------------------------------------------------ round trips
 
 
-@FAST
-@given(episodes())
-def test_episode_round_trip(episode: Episode) -> None:
-    assert_same(decode_episode(encode_episode(episode), TASK), episode)
+ROUND_TRIPS: dict[str, tuple[st.SearchStrategy[Any], Callable[[Any], bytes], Callable[[bytes], Any]]] = {
+    "episode": (episodes(), encode_episode, lambda payload: decode_episode(payload, TASK)),
+    "policy": (snapshots(), encode_policy, lambda payload: decode_policy(payload, TASK, TEMPLATE)),
+    "curriculum": (curriculum_states(), encode_curriculum, lambda payload: decode_curriculum(payload, TASK)),
+    "test_result": (test_results, encode_test_result, decode_test_result),
+    "status": (statuses, encode_status, decode_status),
+    "metrics": (metrics_messages, encode_metrics, decode_metrics),
+    "stop": (stops, encode_stop, decode_stop),
+    "credits": (credit_messages, encode_credits, decode_credits),
+}
+"""Each message kind: its messages, its encoder, its decoder (against the tiny task)."""
 
 
 @FAST
-@given(snapshots())
-def test_policy_round_trip(snapshot: PolicySnapshot) -> None:
-    assert_same(decode_policy(encode_policy(snapshot), TASK, TEMPLATE), snapshot)
-
-
-@FAST
-@given(curriculum_states())
-def test_curriculum_round_trip(state: CurriculumState) -> None:
-    assert_same(decode_curriculum(encode_curriculum(state), TASK), state)
-
-
-@FAST
-@given(test_results)
-def test_test_result_round_trip(result: data.TestResult) -> None:
-    assert_same(decode_test_result(encode_test_result(result)), result)
-
-
-@FAST
-@given(statuses)
-def test_status_round_trip(status: Status) -> None:
-    assert_same(decode_status(encode_status(status)), status)
-
-
-@FAST
-@given(metrics_messages)
-def test_metrics_round_trip(metrics: Metrics) -> None:
-    assert_same(decode_metrics(encode_metrics(metrics)), metrics)
-
-
-@FAST
-@given(stops)
-def test_stop_round_trip(stop: Stop) -> None:
-    assert_same(decode_stop(encode_stop(stop)), stop)
-
-
-@FAST
-@given(credit_messages)
-def test_credits_round_trip(credits: Credits) -> None:
-    assert decode_credits(encode_credits(credits)) == credits
+@pytest.mark.parametrize("kind", ROUND_TRIPS)
+@given(drawn=st.data())
+def test_every_message_round_trips(kind: str, drawn: st.DataObject) -> None:
+    messages, encode, decode = ROUND_TRIPS[kind]
+    message = drawn.draw(messages)
+    assert_same(decode(encode(message)), message)
 
 
 def test_credits_refuse_bad_actor_ids_and_counts() -> None:
@@ -418,16 +392,8 @@ def test_the_readme_documents_exactly_the_declared_fields() -> None:
 
 
 def tiny_episode() -> Episode:
-    return Episode(
-        observation=np.zeros((3, 5), np.float32),
-        achieved_goal=np.zeros((3, 3), np.float32),
-        action=np.zeros((2, 2), np.float32),
-        goal=np.zeros(3, np.float32),
-        desired_goal=np.ones(3, np.float32),
-        success=True,
-        exploration=False,
-        policy_version=2,
-        actor_id=0,
+    return still_episode(
+        observation_dim=5, action_dim=2, desired_goal=np.ones(3, np.float32), success=True, policy_version=2, actor_id=0
     )
 
 

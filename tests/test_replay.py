@@ -22,7 +22,7 @@ from dcrl.services.learner import (
     concatenate,
     sample_augmented_batch,
     sample_her_batch,
-    sample_training_batches,
+    sample_training_chunk,
 )
 
 torch.set_num_threads(1)
@@ -235,7 +235,7 @@ def test_augmented_transitions_take_goals_from_the_given_set(reward_fn):
 def test_training_batches_are_her_rows_then_augmented_rows(reward_fn):
     buffer = filled_buffer(PUSH, capacity_episodes=6, episodes=6)
     goals = np.random.default_rng(5).random((40, 3)).astype(np.float32) + 100.0  # unlike any goal in the buffer
-    batches = sample_training_batches(buffer, 7, 32, 0.8, goals, 16, reward_fn, np.random.default_rng(6))
+    batches = sample_training_chunk(buffer, 7, 32, 0.8, goals, 16, reward_fn, np.random.default_rng(6)).split(48)
     assert len(batches) == 7 and {len(batch) for batch in batches} == {48}
     for batch in batches:
         episode_id, step = check_transitions_are_whole(batch, PUSH.max_episode_steps)
@@ -246,9 +246,9 @@ def test_training_batches_are_her_rows_then_augmented_rows(reward_fn):
         np.testing.assert_array_equal(batch.reward, reward_fn(next_achieved, batch.goal))
     # Independent draws, not copies of one batch.
     assert not np.array_equal(batches[0].observation, batches[1].observation)
-    without = sample_training_batches(
+    without = sample_training_chunk(
         buffer, 2, 32, 0.8, np.zeros((0, 3), np.float32), 0, reward_fn, np.random.default_rng(7)
-    )
+    ).split(32)
     assert [len(batch) for batch in without] == [32, 32]
 
 

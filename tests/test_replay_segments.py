@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -43,27 +45,36 @@ def tiny(path: Path, capacity_episodes: int = 100, resume_every: int = 15_000) -
     ).resolved()
 
 
-def start(config: RunConfig) -> SerialTrainer:
+@contextlib.contextmanager
+def started(config: RunConfig) -> Iterator[SerialTrainer]:
+    """A new run's trainer, with its run folder; closed, both, when the block ends."""
     assert config.run_dir is not None
-    return SerialTrainer(config, RunFolder(config.run_dir, config, tensorboard=False))
+    with closing(SerialTrainer(config, RunFolder(config.run_dir, config, tensorboard=False))) as trainer:
+        yield trainer
 
 
-def resumed(config: RunConfig) -> SerialTrainer:
+@contextlib.contextmanager
+def resumed(config: RunConfig) -> Iterator[SerialTrainer]:
+    """The trainer resumed from the run's resume checkpoint, without a run folder (unless the block gives it one)."""
     assert config.run_dir is not None
-    trainer = SerialTrainer(config)
-    trainer.resume(config.run_dir / "checkpoints" / "resume.pt")
-    return trainer
+    with closing(SerialTrainer(config)) as trainer:
+        trainer.resume(config.run_dir / "checkpoints" / "resume.pt")
+        yield trainer
+
+
+@contextlib.contextmanager
+def closing(trainer: SerialTrainer) -> Iterator[SerialTrainer]:
+    try:
+        yield trainer
+    finally:
+        trainer.close()
+        if trainer.run_folder is not None:
+            trainer.run_folder.close()
 
 
 def rounds(trainer: SerialTrainer, n: int) -> None:
     for _ in range(n):
         assert trainer.step() is None  # no epoch closes in these tests' few rounds
-
-
-def close(trainer: SerialTrainer) -> None:
-    trainer.close()
-    if trainer.run_folder is not None:
-        trainer.run_folder.close()
 
 
 def segment_files(config: RunConfig) -> list[str]:
@@ -106,8 +117,7 @@ def killed_mid_write(*args: object, **kwargs: object) -> None:
 
 def test_a_resume_checkpoint_writes_only_the_episodes_inserted_since_the_last_one(tmp_path):
     config = tiny(tmp_path / "run")
-    trainer = start(config)
-    try:
+    with started(config) as trainer:
         rounds(trainer, 3)
         trainer.save_resume_checkpoint()
         assert segment_files(config) == ["000000000000-000000000003.pt"]
@@ -126,20 +136,14 @@ def test_a_resume_checkpoint_writes_only_the_episodes_inserted_since_the_last_on
         assert state["replay_segments"]["segments"] == [[0, 3], [3, 5]]
         assert state["replay_segments"]["episodes_inserted"] == 5
         expected = stored(trainer)
-    finally:
-        close(trainer)
-    again = resumed(config)
-    try:
+    with resumed(config) as again:
         assert again.env_steps == 250
         assert_same_replay(stored(again), expected)
-    finally:
-        close(again)
 
 
 def test_a_crash_between_the_segment_and_the_checkpoint_resumes_from_the_previous_checkpoint(tmp_path, monkeypatch):
     config = tiny(tmp_path / "run")
-    trainer = start(config)
-    try:
+    with started(config) as trainer:
         rounds(trainer, 2)
         trainer.save_resume_checkpoint()
         at_checkpoint = stored(trainer)
@@ -150,17 +154,16 @@ def test_a_crash_between_the_segment_and_the_checkpoint_resumes_from_the_previou
                 trainer.save_resume_checkpoint()
         # The segment of the checkpoint that never was is on disk; the previous checkpoint and its segment too.
         assert segment_files(config) == ["000000000000-000000000002.pt", "000000000002-000000000004.pt"]
-        # A crash mid-write of the next segment leaves a cut temporary file.
+        # A crash mid-write of the next segment leaves a cut temporary file. (A write that fails with an error
+        # removes its own, tests/test_files.py; a killed process removes nothing, hence the unlink that does not.)
         rounds(trainer, 1)
         with monkeypatch.context() as patch:
             patch.setattr(torch, "save", killed_mid_write)
+            patch.setattr(Path, "unlink", lambda path, missing_ok=False: None)
             with pytest.raises(OSError, match="killed"):
                 trainer.save_resume_checkpoint()
         assert "000000000002-000000000005.pt.tmp" in segment_files(config)
-    finally:
-        close(trainer)
-    again = resumed(config)
-    try:
+    with resumed(config) as again:
         assert again.env_steps == 100
         assert_same_replay(stored(again), at_checkpoint)
         assert config.run_dir is not None
@@ -169,14 +172,11 @@ def test_a_crash_between_the_segment_and_the_checkpoint_resumes_from_the_previou
         again.save_resume_checkpoint()
         # What the crashes left is gone once a checkpoint that does not list it is on disk.
         assert segment_files(config) == ["000000000000-000000000002.pt", "000000000002-000000000003.pt"]
-    finally:
-        close(again)
 
 
 def test_segments_the_ring_overwrote_go_only_after_a_newer_checkpoint_is_on_disk(tmp_path, monkeypatch):
     config = tiny(tmp_path / "run", capacity_episodes=3)
-    trainer = start(config)
-    try:
+    with started(config) as trainer:
         for _ in range(3):  # one segment of one episode per checkpoint, the ring full after the third
             rounds(trainer, 1)
             trainer.save_resume_checkpoint()
@@ -201,22 +201,16 @@ def test_segments_the_ring_overwrote_go_only_after_a_newer_checkpoint_is_on_disk
         trainer.save_resume_checkpoint()
         assert segment_files(config) == ["000000000003-000000000005.pt", "000000000005-000000000007.pt"]
         expected = stored(trainer)
-    finally:
-        close(trainer)
     assert not np.array_equal(expected["observation"], at_checkpoint["observation"])
-    again = resumed(config)
-    try:
+    with resumed(config) as again:
         assert again.learner.buffer.episodes_inserted == 7
         assert_same_replay(stored(again), expected)  # the ring, slot by slot, from a segment read in part
-    finally:
-        close(again)
 
 
 def test_a_resume_checkpoint_is_written_every_resume_every_env_steps_between_the_epochs(tmp_path):
     config = tiny(tmp_path / "run", resume_every=100)  # epochs of 5,000 env steps, resume checkpoints every 100
     checkpoint = tmp_path / "run" / "checkpoints" / "resume.pt"
-    trainer = start(config)
-    try:
+    with started(config) as trainer:
         rounds(trainer, 1)
         assert not checkpoint.exists()
         rounds(trainer, 1)
@@ -227,5 +221,3 @@ def test_a_resume_checkpoint_is_written_every_resume_every_env_steps_between_the
         assert int(load_checkpoint(checkpoint)["env_steps"]) == 200
         assert trainer.loop.last_eval_steps == -1  # no epoch closed: these are the periodic ones
         assert segment_files(config) == ["000000000000-000000000002.pt", "000000000002-000000000004.pt"]
-    finally:
-        close(trainer)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dcrl.core.agent.goals import ExplorationGoals
+from dcrl.core.agent.goals import EpisodeStart, ExplorationGoals
 from dcrl.core.agent.rollout import ExplorationNoise, evaluate, run_episode
 from dcrl.core.data import CurriculumState, DensityGoals
 from dcrl.core.envs import make_env, task_spec
@@ -27,7 +27,8 @@ def curriculum(epsilon, goals):
 
 
 def choose_goal(task_goal, state, rng):
-    choice = ExplorationGoals().choose(np.zeros(25, np.float32), task_goal, state, ConstantPolicy([0, 0, 0, 0]), rng)
+    start = EpisodeStart(np.zeros(25, np.float32), task_goal, state, ConstantPolicy([0, 0, 0, 0]))
+    choice = ExplorationGoals().choose(start, rng)
     return choice.goal, choice.exploration
 
 

@@ -29,13 +29,12 @@ from dcrl.app.cli import app
 from dcrl.app.launch import free_loopback_port
 from dcrl.app.security.access import ROUTER, Role, access_control, common_name
 from dcrl.app.security.certificates import issue, load_ca, make_ca
-from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
 from dcrl.core.errors import ConfigError
 from dcrl.core.runs import read_metrics
 from dcrl.protocol import Keys, Status, decode_status, encode_status
 from dcrl.protocol.session import SessionConfig, SessionError, open_session
 
-from .harness import ProcessOwner, accepts, wait_until
+from .harness import ProcessOwner, accepts, quick_config, wait_until
 
 RUN = "sec"
 KEYS = Keys(RUN)
@@ -581,26 +580,12 @@ def test_a_client_cannot_read_the_router_admin_space(network):
 # --- a secured run, end to end --------------------------------------------------------------------------------------
 
 
-def tiny_config() -> RunConfig:
-    """FetchReach, 600 env steps in two epochs: the learner's stop at the budget ends the run."""
-    return RunConfig(
-        env_id="FetchReach-v4",
-        seed=3,
-        curriculum=CurriculumConfig(alpha=0.5, refit_every_episodes=2),
-        schedule=ScheduleConfig(
-            total_env_steps=600,
-            samples_per_insert=8.0,
-            eval_every_env_steps=300,
-            eval_episodes=3,
-            broadcast_every_updates=10,
-        ),
-    )
-
-
 def test_a_secured_run_trains_end_to_end_through_the_router(processes: ProcessOwner, tmp_path):
     port = free_loopback_port()
     secrets = initialized(tmp_path / "secrets", port)
-    (tmp_path / "config.json").write_text(json.dumps(tiny_config().to_dict()))
+    # FetchReach, 600 env steps in two epochs: the learner's stop at the budget ends the run.
+    config = quick_config(total_env_steps=600, eval_every_env_steps=300)
+    (tmp_path / "config.json").write_text(json.dumps(config.to_dict()))
     logs = tmp_path / "logs"
     logs.mkdir()
 

@@ -16,29 +16,17 @@ import numpy as np
 import pytest
 
 from dcrl.core import data
-from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.config import CurriculumConfig, RunConfig
 from dcrl.core.runs import read_metrics
 from dcrl.protocol import decode_episode, decode_metrics, decode_test_result, encode_test_result
 
-from .harness import Monitor, ProcessOwner, Services, children, port_is_bound
+from .harness import Monitor, ProcessOwner, Services, children, port_is_bound, quick_config
 
 ALPHA = 0.5
 
 
 def fast_config() -> RunConfig:
-    """FetchReach with a low samples-per-insert ratio, frequent broadcasts and refits: everything happens in seconds."""
-    return RunConfig(
-        env_id="FetchReach-v4",
-        seed=3,
-        curriculum=CurriculumConfig(alpha=ALPHA, refit_every_episodes=2),
-        schedule=ScheduleConfig(
-            total_env_steps=1_000_000,
-            samples_per_insert=8.0,
-            eval_every_env_steps=2000,
-            eval_episodes=3,
-            broadcast_every_updates=10,
-        ),
-    )
+    return quick_config(alpha=ALPHA)
 
 
 def start(owner: ProcessOwner, folder: Path, router: bool):
@@ -222,10 +210,7 @@ def test_through_a_router(processes, tmp_path):
 
 
 def test_stop_message_from_the_learner_ends_the_run_at_the_budget(processes, tmp_path):
-    config = dataclasses.replace(
-        fast_config(),
-        schedule=dataclasses.replace(fast_config().schedule, total_env_steps=600, eval_every_env_steps=300),
-    )
+    config = quick_config(alpha=ALPHA, total_env_steps=600, eval_every_env_steps=300)
     services = Services(config, tmp_path, processes)
     services.start(actors=2)
     try:

@@ -10,25 +10,7 @@ from typing import Any
 
 import pytest
 
-from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
-
-from .harness import Monitor, ProcessOwner, Services
-
-
-def tiny_config() -> RunConfig:
-    """FetchReach with a low samples-per-insert ratio and frequent broadcasts: the run is under way in seconds."""
-    return RunConfig(
-        env_id="FetchReach-v4",
-        seed=3,
-        curriculum=CurriculumConfig(alpha=0.5, refit_every_episodes=2),
-        schedule=ScheduleConfig(
-            total_env_steps=1_000_000,
-            samples_per_insert=8.0,
-            eval_every_env_steps=2000,
-            eval_episodes=3,
-            broadcast_every_updates=10,
-        ),
-    )
+from .harness import Monitor, ProcessOwner, Services, quick_config
 
 
 def dcrl_status(processes: ProcessOwner, services: Services) -> tuple[int, dict[str, Any]]:
@@ -43,7 +25,7 @@ def dcrl_status(processes: ProcessOwner, services: Services) -> tuple[int, dict[
 
 @pytest.mark.process
 def test_status_sees_every_service_of_a_run_then_names_the_killed_learner_missing(processes, tmp_path):
-    services = Services(tiny_config(), tmp_path, processes)
+    services = Services(quick_config(), tmp_path, processes)
     services.start(actors=2)
     monitor = Monitor(services)
     try:

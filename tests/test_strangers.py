@@ -16,13 +16,13 @@ import numpy as np
 import zenoh
 
 from dcrl.core.agent.policy import weight_templates
-from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.config import RunConfig, ScheduleConfig
 from dcrl.core.data import NormalizerStats, PolicySnapshot
 from dcrl.core.data import TestResult as Result
 from dcrl.protocol import Keys, encode_episode, encode_policy, encode_test_result
 from dcrl.services.actor.following import MAX_CLOCK_SKEW_MS, Verdict, live_learner, policy_verdict
 
-from .harness import Monitor, ProcessOwner, Services
+from .harness import Monitor, ProcessOwner, Services, quick_config
 from .test_goal_scatter import reach_episode
 
 NOW = 1_800_000_000_000  # ms since the epoch, a moment in 2027
@@ -67,17 +67,7 @@ def test_a_learner_incarnation_token_names_its_incarnation_and_no_other_key_does
 
 def fast_config() -> RunConfig:
     """FetchReach with frequent broadcasts and no evaluation in the test's time: only the policies matter here."""
-    return RunConfig(
-        env_id="FetchReach-v4",
-        seed=5,
-        curriculum=CurriculumConfig(alpha=0.5, refit_every_episodes=2),
-        schedule=ScheduleConfig(
-            total_env_steps=1_000_000,
-            samples_per_insert=8.0,
-            eval_every_env_steps=1_000_000,
-            broadcast_every_updates=10,
-        ),
-    )
+    return quick_config(seed=5, eval_every_env_steps=1_000_000, eval_episodes=ScheduleConfig().eval_episodes)
 
 
 def forged_policy(config: RunConfig, incarnation: int, version: int) -> bytes:

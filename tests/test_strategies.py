@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from dcrl.core.agent.goals import (
+    EpisodeStart,
     ExplorationGoals,
     MatchedTaskGoals,
     RarestReachableGoals,
@@ -145,7 +146,8 @@ def test_mega_pursues_the_rarest_candidate_the_critic_still_values() -> None:
     selector = RarestReachableGoals(candidates=64, mix_desired_goal=False)
     policy = TableValuedPolicy(np.zeros(3, np.float32))
     rng = np.random.default_rng(0)
-    chosen = [selector.choose(np.zeros(25, np.float32), goals[3], state, policy, rng) for _ in range(20)]
+    start = EpisodeStart(np.zeros(25, np.float32), goals[3], state, policy)
+    chosen = [selector.choose(start, rng) for _ in range(20)]
     # 64 draws from 4 candidates hold every candidate (with overwhelming probability): always goal 2 (value -2).
     assert all(c.exploration and np.array_equal(c.goal, goals[2]) for c in chosen)
 
@@ -156,7 +158,8 @@ def test_omega_keeps_the_task_goal_at_alpha_one_and_mega_without_a_critic_keeps_
     state = CurriculumState(1, 0.0, 0.0, GoalCandidates(goals, np.zeros(1, np.float32), -3.0, 1.0))
     omega = RarestReachableGoals(candidates=4, mix_desired_goal=True)
     choice = omega.choose(
-        np.zeros(25, np.float32), task_goal, state, TableValuedPolicy(np.zeros(3)), np.random.default_rng(1)
+        EpisodeStart(np.zeros(25, np.float32), task_goal, state, TableValuedPolicy(np.zeros(3))),
+        np.random.default_rng(1),
     )
     assert not choice.exploration and np.array_equal(choice.goal, task_goal)
 
@@ -164,7 +167,8 @@ def test_omega_keeps_the_task_goal_at_alpha_one_and_mega_without_a_critic_keeps_
         has_value = False
 
     mega = RarestReachableGoals(candidates=4, mix_desired_goal=False)
-    choice = mega.choose(np.zeros(25, np.float32), task_goal, state, NoCritic(np.zeros(3)), np.random.default_rng(1))
+    start = EpisodeStart(np.zeros(25, np.float32), task_goal, state, NoCritic(np.zeros(3)))
+    choice = mega.choose(start, np.random.default_rng(1))
     assert not choice.exploration and choice.goal is task_goal
 
 

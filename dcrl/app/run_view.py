@@ -29,6 +29,9 @@ SERVICE_ORDER: tuple[str, ...] = (*REQUIRED_SERVICES, Service.LAUNCHER.value)
 
 State = Literal["ok", "missing", "stalled"]
 
+ByInstance = Mapping[tuple[str, str], Status]
+"""Kept statuses by (service, instance): the newest of each, or the oldest."""
+
 
 # --- the rules the launcher and `dcrl status` share ----------------------------------------------------------------
 
@@ -184,7 +187,7 @@ def learner_counts(learner: Status, oldest: Status | None) -> Counts:
     )
 
 
-def actor_counts(here: list[Status], oldest: Mapping[tuple[str, str], Status], learner: Status | None) -> Counts:
+def actor_counts(here: list[Status], oldest: ByInstance, learner: Status | None) -> Counts:
     """The actors' played env steps and rate summed, and the oldest policy one acts with and how far behind it is."""
     env_steps = int(sum(status.counters.get("env_steps", 0.0) for status in here))
     rates = [rate for status in here if (rate := _rate(status, oldest.get((status.service, status.instance))))
@@ -197,12 +200,7 @@ def actor_counts(here: list[Status], oldest: Mapping[tuple[str, str], Status], l
     return env_steps, sum(rates) if rates else None, version, lag
 
 
-def service_row(
-    service: str,
-    newest_by_instance: Mapping[tuple[str, str], Status],
-    oldest_by_instance: Mapping[tuple[str, str], Status],
-    now: float,
-) -> ServiceRow:
+def service_row(service: str, newest_by_instance: ByInstance, oldest_by_instance: ByInstance, now: float) -> ServiceRow:
     """The row of `service` from the newest and the oldest kept status of each instance."""
     everyone = list(newest_by_instance.values())
     heard = [status for status in everyone if status.service == service]
@@ -241,12 +239,7 @@ def service_row(
     )
 
 
-def run_view(
-    run: str,
-    newest_by_instance: Mapping[tuple[str, str], Status],
-    oldest_by_instance: Mapping[tuple[str, str], Status],
-    now: float,
-) -> RunView:
+def run_view(run: str, newest_by_instance: ByInstance, oldest_by_instance: ByInstance, now: float) -> RunView:
     """The run at `now`: a row for each needed service and for every other service heard from, then the verdict."""
     heard = {status.service for status in newest_by_instance.values()}
     names = [*SERVICE_ORDER, *sorted(heard - set(SERVICE_ORDER))]

@@ -14,7 +14,7 @@ from .sampling import (
     her_future_goals,
     sample_augmented_batch,
     sample_her_batch,
-    sample_training_batches,
+    sample_training_chunk,
     sample_transition_indices,
 )
 
@@ -30,7 +30,7 @@ __all__ = [
     "her_future_goals",
     "sample_augmented_batch",
     "sample_her_batch",
-    "sample_training_batches",
+    "sample_training_chunk",
     "sample_transition_indices",
     "run_rate_limiter",
 ]

@@ -190,6 +190,11 @@ class DDPG:
             torch.square(policy_action / MAX_ACTION)
         )
 
+        self.apply_losses(critic_loss, actor_loss)
+        return torch.stack((critic_loss.detach(), actor_loss.detach(), q.detach().mean()))
+
+    def apply_losses(self, critic_loss: torch.Tensor, actor_loss: torch.Tensor) -> None:
+        """A step's two gradient steps from its losses, the critic's and the actor's, then the target update if due."""
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.actor_optimizer.zero_grad(set_to_none=True)
@@ -202,7 +207,6 @@ class DDPG:
         self.updates += 1
         if self.updates % self.target_update_interval == 0:
             self.update_target_networks()
-        return torch.stack((critic_loss.detach(), actor_loss.detach(), q.detach().mean()))
 
     def forward_precision(self) -> contextlib.AbstractContextManager[object]:
         """The context the forward passes of a gradient step run in: a bf16 autocast under bf16, else nothing."""

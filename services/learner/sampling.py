@@ -173,39 +173,6 @@ def sample_augmented_batch(
     return gather_transitions(buffer, episode, step, goal, reward_fn)
 
 
-def sample_training_batches(
-    buffer: EpisodeReplayBuffer,
-    batches: int,
-    batch_size: int,
-    relabel_probability: float,
-    augmentation_goals: np.ndarray,
-    augmented: int,
-    reward_fn: RewardFunction,
-    rng: np.random.Generator,
-    actual_fraction: float = 0.0,
-) -> list[TransitionBatch]:
-    """`batches` training batches, each batch_size HER transitions followed by `augmented` augmented ones.
-
-    Each batch is an independent draw from the same distribution as
-    concatenate(sample_her_batch(...), sample_augmented_batch(...)), but all of them come from one index draw, one
-    gather per array and one reward call. That matters: after a gradient step has flushed the CPU caches, every
-    distinct numpy call costs tens of microseconds, so per-call overhead, not data, dominates batches this small.
-    The batches are views into one chunk of memory, the one `sample_training_chunk` returns.
-    """
-    chunk = sample_training_chunk(
-        buffer,
-        batches,
-        batch_size,
-        relabel_probability,
-        augmentation_goals,
-        augmented,
-        reward_fn,
-        rng,
-        actual_fraction=actual_fraction,
-    )
-    return chunk.split(batch_size + augmented)
-
-
 def sample_training_chunk(
     buffer: EpisodeReplayBuffer,
     batches: int,
@@ -218,8 +185,13 @@ def sample_training_chunk(
     episode_probability: np.ndarray | None = None,
     actual_fraction: float = 0.0,
 ) -> TransitionBatch:
-    """The batches of `sample_training_batches` as one batch of batches * (batch_size + augmented) rows, in order.
+    """`batches` training batches as one chunk of batches * (batch_size + augmented) rows: each batch batch_size HER
+    transitions followed by `augmented` augmented ones, in order (`TransitionBatch.split` cuts it into its batches).
 
+    Each batch is an independent draw from the same distribution as
+    concatenate(sample_her_batch(...), sample_augmented_batch(...)), but all of them come from one index draw, one
+    gather per array and one reward call. That matters: after a gradient step has flushed the CPU caches, every
+    distinct numpy call costs tens of microseconds, so per-call overhead, not data, dominates batches this small.
     A learner on a GPU copies the whole chunk to the device at once and slices its batches there.
     `episode_probability` (MEP) weighs the episodes transitions are drawn from (see `sample_transition_indices`).
     """

@@ -8,7 +8,7 @@
 - `rollout`: one episode with exploration noise and the selector's goal, and test-success evaluation.
 """
 
-from .goals import GoalChoice, GoalSelector, make_goal_selector
+from .goals import EpisodeStart, GoalChoice, GoalSelector, make_goal_selector
 from .networks import MAX_ACTION, Actor, Critic, init_weights, load_weights, weights_to_numpy
 from .normalizer import RunningNormalizer, normalize_with_stats
 from .policy import Policy
@@ -22,6 +22,7 @@ __all__ = [
     "Policy",
     "RunningNormalizer",
     "weights_to_numpy",
+    "EpisodeStart",
     "GoalChoice",
     "GoalSelector",
     "make_goal_selector",

@@ -1,9 +1,9 @@
 """Rollout goal selection: which goal an episode pursues, chosen at its start. One extension point, every strategy.
 
 An actor (or the serial trainer's actor loop) resets its env, then asks its `GoalSelector` for the episode's goal
-given the first observation, the task's own goal, the curriculum's latest message and the acting policy (whose
-critic values candidate goals for MEGA and OMEGA). Strategies that act elsewhere (CHER on replay batches, MEP on
-replay priorities) and HER pursue the task's own goal.
+given its `EpisodeStart`: the first observation, the task's own goal, the curriculum's latest message and the acting
+policy (whose critic values candidate goals for MEGA and OMEGA). Strategies that act elsewhere (CHER on replay
+batches, MEP on replay priorities) and HER pursue the task's own goal.
 
 | strategy | selector | what it needs |
 |---|---|---|
@@ -16,7 +16,7 @@ replay priorities) and HER pursue the task's own goal.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -25,6 +25,8 @@ from dcrl.core.data import CurriculumState, DensityGoals, GoalCandidates, Matche
 from dcrl.core.strategies import GoalSource, strategy_parts
 
 from .mega import choose_mega_goal, choose_omega_goal
+
+PayloadT = TypeVar("PayloadT")
 
 
 class ActingPolicy(Protocol):
@@ -61,31 +63,41 @@ class GoalChoice:
     task: PlacedTask | None = None  # HGG: the task the episode plays, placed in the env before the first action
 
 
+@dataclass(frozen=True)
+class EpisodeStart:
+    """What a goal selector knows when an episode starts."""
+
+    observation: np.ndarray  # (observation_dim,) float32: the episode's first observation
+    task_goal: np.ndarray  # (goal_dim,) float32: the goal the env's reset drew
+    curriculum: CurriculumState | None  # the curriculum's latest message; None before its first
+    policy: ActingPolicy  # the policy that plays the episode
+
+    def payload(self, kind: type[PayloadT]) -> PayloadT | None:
+        """The curriculum's payload if it is a `kind`, the one a selector acts on; None otherwise."""
+        payload = None if self.curriculum is None else self.curriculum.payload
+        return payload if isinstance(payload, kind) else None
+
+    @property
+    def epsilon(self) -> float:
+        """The curriculum's epsilon; 0 before its first message."""
+        return 0.0 if self.curriculum is None else self.curriculum.epsilon
+
+    def pursue_task_goal(self) -> GoalChoice:
+        """The task's own goal: what a selector chooses while it has nothing else to go on."""
+        return GoalChoice(self.task_goal, exploration=False)
+
+
 class GoalSelector(Protocol):
-    def choose(
-        self,
-        observation: np.ndarray,
-        task_goal: np.ndarray,
-        curriculum: CurriculumState | None,
-        policy: ActingPolicy,
-        rng: np.random.Generator,
-    ) -> GoalChoice:
-        """The goal of an episode that starts at `observation` with the task's goal `task_goal`."""
+    def choose(self, start: EpisodeStart, rng: np.random.Generator) -> GoalChoice:
+        """The goal of the episode that starts at `start`."""
         ...
 
 
 class TaskGoals:
     """HER, CHER and MEP: every episode pursues the task's own goal."""
 
-    def choose(
-        self,
-        observation: np.ndarray,
-        task_goal: np.ndarray,
-        curriculum: CurriculumState | None,
-        policy: ActingPolicy,
-        rng: np.random.Generator,
-    ) -> GoalChoice:
-        return GoalChoice(task_goal, exploration=False)
+    def choose(self, start: EpisodeStart, rng: np.random.Generator) -> GoalChoice:
+        return start.pursue_task_goal()
 
 
 class ExplorationGoals:
@@ -94,24 +106,16 @@ class ExplorationGoals:
     Without exploration goals yet (before the curriculum's first fit) the task's goal is kept.
     """
 
-    def choose(
-        self,
-        observation: np.ndarray,
-        task_goal: np.ndarray,
-        curriculum: CurriculumState | None,
-        policy: ActingPolicy,
-        rng: np.random.Generator,
-    ) -> GoalChoice:
-        if curriculum is None or not isinstance(curriculum.payload, DensityGoals):
-            return GoalChoice(task_goal, exploration=False)
-        goals = curriculum.payload.exploration_goals
-        if len(goals) == 0:
-            return GoalChoice(task_goal, exploration=False)
+    def choose(self, start: EpisodeStart, rng: np.random.Generator) -> GoalChoice:
+        payload = start.payload(DensityGoals)
+        if payload is None or len(payload.exploration_goals) == 0:
+            return start.pursue_task_goal()
+        goals = payload.exploration_goals
         # Draw the coin every time so the random stream does not depend on epsilon being zero.
-        replace = rng.random() < curriculum.epsilon
+        replace = rng.random() < start.epsilon
         index = int(rng.integers(len(goals)))
         if not replace:
-            return GoalChoice(task_goal, exploration=False)
+            return start.pursue_task_goal()
         return GoalChoice(goals[index].astype(np.float32), exploration=True)
 
 
@@ -129,20 +133,13 @@ class RarestReachableGoals:
         self.candidates = candidates
         self.mix_desired_goal = mix_desired_goal
 
-    def choose(
-        self,
-        observation: np.ndarray,
-        task_goal: np.ndarray,
-        curriculum: CurriculumState | None,
-        policy: ActingPolicy,
-        rng: np.random.Generator,
-    ) -> GoalChoice:
-        if curriculum is None or not isinstance(curriculum.payload, GoalCandidates):
-            return GoalChoice(task_goal, exploration=False)
-        payload = curriculum.payload
-        if len(payload.goals) == 0 or not isinstance(policy, ValuedPolicy) or not policy.has_value:
-            return GoalChoice(task_goal, exploration=False)
+    def choose(self, start: EpisodeStart, rng: np.random.Generator) -> GoalChoice:
+        payload = start.payload(GoalCandidates)
+        policy = start.policy
+        if payload is None or len(payload.goals) == 0 or not isinstance(policy, ValuedPolicy) or not policy.has_value:
+            return start.pursue_task_goal()
 
+        observation, task_goal = start.observation, start.task_goal
         rows = rng.integers(0, len(payload.goals), size=self.candidates)
         candidates = payload.goals[rows]
         observations = np.broadcast_to(observation.astype(np.float32), (len(rows) + 1, observation.shape[0]))
@@ -165,19 +162,10 @@ class MatchedTaskGoals:
             raise ValueError(f"noise = {noise}; allowed: >= 0 metres")
         self.noise = noise
 
-    def choose(
-        self,
-        observation: np.ndarray,
-        task_goal: np.ndarray,
-        curriculum: CurriculumState | None,
-        policy: ActingPolicy,
-        rng: np.random.Generator,
-    ) -> GoalChoice:
-        if curriculum is None or not isinstance(curriculum.payload, MatchedTasks):
-            return GoalChoice(task_goal, exploration=False)
-        tasks = curriculum.payload
-        if len(tasks.goals) == 0:
-            return GoalChoice(task_goal, exploration=False)
+    def choose(self, start: EpisodeStart, rng: np.random.Generator) -> GoalChoice:
+        tasks = start.payload(MatchedTasks)
+        if tasks is None or len(tasks.goals) == 0:
+            return start.pursue_task_goal()
         j = int(rng.integers(len(tasks.goals)))
         goal = tasks.goals[j].astype(np.float32).copy()
         goal[:2] += (self.noise * rng.standard_normal(2)).astype(np.float32)

@@ -50,8 +50,9 @@ def init_weights(module: nn.Module, generator: torch.Generator) -> None:
             nn.init.zeros_(layer.bias)
 
 
-class Actor(nn.Module):
-    """pi(s, g) = max_action * tanh(MLP([s, g])), on normalized observation and goal."""
+class GoalConditioned(nn.Module):
+    """An MLP on normalized observation and goal for actions bounded by `max_action`: the actor and the critic, each
+    saying what its MLP takes and gives (`mlp_sizes`)."""
 
     def __init__(
         self,
@@ -64,27 +65,31 @@ class Actor(nn.Module):
     ) -> None:
         super().__init__()
         self.max_action = max_action
-        self.net = MLP(observation_dim + goal_dim, action_dim, hidden_size, hidden_layers)
+        self.net = MLP(*self.mlp_sizes(observation_dim, goal_dim, action_dim), hidden_size, hidden_layers)
+
+    @staticmethod
+    def mlp_sizes(observation_dim: int, goal_dim: int, action_dim: int) -> tuple[int, int]:
+        """The MLP's input and output sizes."""
+        raise NotImplementedError
+
+
+class Actor(GoalConditioned):
+    """pi(s, g) = max_action * tanh(MLP([s, g])), on normalized observation and goal."""
+
+    @staticmethod
+    def mlp_sizes(observation_dim: int, goal_dim: int, action_dim: int) -> tuple[int, int]:
+        return observation_dim + goal_dim, action_dim
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         return self.max_action * torch.tanh(self.net(torch.cat((observation, goal), dim=-1)))
 
 
-class Critic(nn.Module):
+class Critic(GoalConditioned):
     """Q(s, g, a) = MLP([s, g, a / max_action]), on normalized observation and goal."""
 
-    def __init__(
-        self,
-        observation_dim: int,
-        goal_dim: int,
-        action_dim: int,
-        hidden_size: int = 256,
-        hidden_layers: int = 3,
-        max_action: float = 1.0,
-    ) -> None:
-        super().__init__()
-        self.max_action = max_action
-        self.net = MLP(observation_dim + goal_dim + action_dim, 1, hidden_size, hidden_layers)
+    @staticmethod
+    def mlp_sizes(observation_dim: int, goal_dim: int, action_dim: int) -> tuple[int, int]:
+        return observation_dim + goal_dim + action_dim, 1
 
     def forward(self, observation: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q values of shape (B,)."""

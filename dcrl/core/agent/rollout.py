@@ -14,7 +14,7 @@ from dcrl.core.config import ActorConfig
 from dcrl.core.data import CurriculumState, Episode
 from dcrl.core.envs import place_task
 
-from .goals import ActingPolicy, GoalChoice, GoalSelector
+from .goals import ActingPolicy, EpisodeStart, GoalChoice, GoalSelector
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,8 @@ def run_episode(
     task_goal = observation["desired_goal"].astype(np.float32)
     choice = GoalChoice(task_goal, exploration=False)
     if noise is not None and selector is not None:
-        choice = selector.choose(observation["observation"].astype(np.float32), task_goal, curriculum, policy, rng)
+        start = EpisodeStart(observation["observation"].astype(np.float32), task_goal, curriculum, policy)
+        choice = selector.choose(start, rng)
     if choice.task is not None:
         observation = place_task(env, choice.task.object_start, choice.task.desired_goal)
         task_goal = observation["desired_goal"].astype(np.float32)

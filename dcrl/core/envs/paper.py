@@ -24,7 +24,7 @@ import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 from xml.etree import ElementTree
 
 import gymnasium as gym
@@ -210,11 +210,9 @@ class Box:
         return bool(np.all(np.abs(np.asarray(center) - self.center) < self.half_size + np.asarray(half_size)))
 
 
-class _SceneFetchEnv(MujocoFetchEnv, EzPickle):
-    """A gymnasium-robotics MuJoCo Fetch env whose scene is one of this package's XML files (see `load_scene`)."""
-
-    scene: ClassVar[Scene]
-    """Each task's class names its scene."""
+class _PaperTask:
+    """What every task here shares, before its gymnasium-robotics env in the bases: the constructor's four arguments,
+    from which pickling rebuilds the task."""
 
     def __init__(
         self,
@@ -223,6 +221,24 @@ class _SceneFetchEnv(MujocoFetchEnv, EzPickle):
         width: int = RENDER_SIZE,
         height: int = RENDER_SIZE,
     ) -> None:
+        arguments = {"reward_type": reward_type, "render_mode": render_mode, "width": width, "height": height}
+        self._build(arguments)
+        # Pickling rebuilds the task from its own constructor's arguments, which are these four for every task; the
+        # parent env recorded its own (the camera among them), replaced here.
+        EzPickle.__init__(self, **arguments)  # type: ignore[arg-type]  # every task is an EzPickle too
+
+    def _build(self, arguments: dict[str, Any]) -> None:
+        """The env's construction with the four arguments: its gymnasium-robotics env's, then its own."""
+        raise NotImplementedError
+
+
+class _SceneFetchEnv(_PaperTask, MujocoFetchEnv, EzPickle):
+    """A gymnasium-robotics MuJoCo Fetch env whose scene is one of this package's XML files (see `load_scene`)."""
+
+    scene: ClassVar[Scene]
+    """Each task's class names its scene."""
+
+    def _build(self, arguments: dict[str, Any]) -> None:
         scene = self.scene
         MujocoFetchEnv.__init__(
             self,
@@ -243,13 +259,8 @@ class _SceneFetchEnv(MujocoFetchEnv, EzPickle):
             obj_range=scene.object_range,
             target_range=scene.target_range,
             distance_threshold=FETCH_DISTANCE_THRESHOLD,
-            reward_type=reward_type,
-            render_mode=render_mode,
-            width=width,
-            height=height,
+            **arguments,
         )
-        # Pickling rebuilds the task from its own constructor's arguments, which are these four for every task.
-        EzPickle.__init__(self, reward_type=reward_type, render_mode=render_mode, width=width, height=height)
         self.obstacles: tuple[Box, ...] = tuple(Box.of_geom(self.model, name) for name in scene.obstacle_geoms)
         self._measure_scene()
 
@@ -330,28 +341,14 @@ class FetchPushObstacleEnv(_SceneFetchEnv):
         return np.array([x, y, self.height_offset])
 
 
-class FetchPnPInAirEnv(MujocoFetchPickAndPlaceEnv):
+class FetchPnPInAirEnv(_PaperTask, MujocoFetchPickAndPlaceEnv):
     """FetchPickAndPlace-v4 with every goal in the air: 0.20 to 0.45 m above the table (MEGA's "hard" variant).
 
     Same scene, start distribution and goal xy (gripper xy + U(-0.15, 0.15)^2) as FetchPickAndPlace-v4.
     """
 
-    def __init__(
-        self,
-        reward_type: str = "sparse",
-        render_mode: str | None = None,
-        width: int = RENDER_SIZE,
-        height: int = RENDER_SIZE,
-    ) -> None:
-        super().__init__(
-            reward_type=reward_type,
-            default_camera_config=PNP_IN_AIR_CAMERA.config(),
-            render_mode=render_mode,
-            width=width,
-            height=height,
-        )
-        # The parent recorded its own constructor arguments for pickling (the camera among them); record ours.
-        EzPickle.__init__(self, reward_type=reward_type, render_mode=render_mode, width=width, height=height)
+    def _build(self, arguments: dict[str, Any]) -> None:
+        MujocoFetchPickAndPlaceEnv.__init__(self, default_camera_config=PNP_IN_AIR_CAMERA.config(), **arguments)
 
     def _sample_goal(self) -> np.ndarray:
         goal = self.initial_gripper_xpos[:3] + self.np_random.uniform(-self.target_range, self.target_range, size=3)
