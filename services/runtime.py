@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from dcrl.core.signals import install_stop_handlers
 from dcrl.protocol import Keys, ProtocolError, Status, Stop, check_chunk, decode_stop, encode_status, encode_stop
 from dcrl.protocol.session import (
     STATUS_QOS,
@@ -444,10 +445,6 @@ def configure_logging(level: str) -> None:
 
 
 def install_signal_handlers(stop: Callable[[str], None]) -> None:
-    """SIGINT and SIGTERM ask for a clean stop instead of killing the process mid-write."""
-
-    def handler(signum: int, _frame: object) -> None:
-        stop(f"signal {signal.Signals(signum).name}")
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    """SIGINT and SIGTERM ask for a clean stop instead of killing the process mid-write; a service's handlers last
+    as long as its process, so nothing is restored."""
+    install_stop_handlers(lambda signum: stop(f"signal {signal.Signals(signum).name}"))

@@ -20,9 +20,7 @@ import dataclasses
 import logging
 import math
 import os
-import signal
 import sys
-import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +29,7 @@ from typing import TYPE_CHECKING, TextIO
 from dcrl.core.errors import ConfigError
 from dcrl.core.resume import RESUME_MAY_DIFFER as RESUME_MAY_DIFFER  # the rule `train(resume=True)` applies
 from dcrl.core.resume import Intent, Mode, checked_resume_config, plan_run
+from dcrl.core.signals import StopRequest, handling_stop_signals
 
 if TYPE_CHECKING:
     from dcrl.app.progress import RoundCounts
@@ -188,49 +187,43 @@ def _train_serial_holding(
         trainer.close()
         raise
     trainer.run_folder = run
-    stopping: list[str] = []
     with record_logs(path / "logs" / SERIAL_LOG), open(os.devnull, "w") as discard:
         _echo(out, f"{verb} of {config.env_id} ({config.curriculum.strategy.value}), seed {config.seed}: {path}")
 
-        def request_stop(signum: int, frame: object) -> None:
-            if stopping:  # a second signal: stop now, keeping the last checkpoint on disk
-                raise KeyboardInterrupt
-            stopping.append(signal.Signals(signum).name)
-            _echo(out, f"{stopping[0]}: stopping after this round with a checkpoint (again to stop at once)", True)
+        def say_stopping(name: str) -> None:
+            _echo(out, f"{name}: stopping after this round with a checkpoint (again to stop at once)", True)
 
-        # Python lets only the main thread set signal handlers; elsewhere the caller's own stay in force.
-        signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
-        previous = {signum: signal.signal(signum, request_stop) for signum in signals}
+        stopping = StopRequest(say_stopping)  # a second signal: stop now, keeping the last checkpoint on disk
         try:
-            table = ProgressTable(SERIAL_COLUMNS, file=out if out is not None else discard)
-            shown = SerialProgress(
-                table,
-                trainer.config.schedule.total_env_steps,
-                _round_counts(trainer),
-                test_success=trainer.history[-1].test_success if trainer.history else None,
-                epochs=len(trainer.history),
-                interval=interval,
-            )
-            trainer.run(
-                stop_early=lambda: bool(stopping),
-                after_round=lambda epoch: shown.after_round(_round_counts(trainer), epoch),
-            )
-        except KeyboardInterrupt:
-            stopping.append("KeyboardInterrupt")
-            _echo(out, "interrupted: the run folder holds every finished epoch and the last checkpoint", True)
+            with handling_stop_signals(stopping):
+                try:
+                    table = ProgressTable(SERIAL_COLUMNS, file=out if out is not None else discard)
+                    shown = SerialProgress(
+                        table,
+                        trainer.config.schedule.total_env_steps,
+                        _round_counts(trainer),
+                        test_success=trainer.history[-1].test_success if trainer.history else None,
+                        epochs=len(trainer.history),
+                        interval=interval,
+                    )
+                    trainer.run(
+                        stop_early=lambda: stopping.requested,
+                        after_round=lambda epoch: shown.after_round(_round_counts(trainer), epoch),
+                    )
+                except KeyboardInterrupt:
+                    stopping.request("KeyboardInterrupt")
+                    _echo(out, "interrupted: the run folder holds every finished epoch and the last checkpoint", True)
         finally:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
             trainer.close()
             run.close()
         history = trainer.history
-        if stopping:
+        if stopping.requested:
             _echo(
                 out, f"stopped at {trainer.env_steps:,d} env steps; continue with: dcrl train --serial --resume {path}"
             )
         if history:
             _echo(out, f"final test success {history[-1].test_success:.2f} after {history[-1].env_steps:,d} env steps")
-    return TrainResult(path, tuple(history), stopped=bool(stopping))
+    return TrainResult(path, tuple(history), stopped=stopping.requested)
 
 
 def _round_counts(trainer: SerialTrainer) -> RoundCounts:

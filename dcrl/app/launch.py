@@ -13,10 +13,8 @@ import json
 import logging
 import os
 import re
-import signal
 import socket
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +35,7 @@ from dcrl.app.run_view import lost_episodes, newest, per_second, present, reject
 from dcrl.core.config import RunConfig
 from dcrl.core.resume import Intent, Mode, plan_run
 from dcrl.core.runs import default_run_dir, holding_run_folder
+from dcrl.core.signals import StopRequest, handling_stop_signals
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig
 from dcrl.services.runtime import PARENT_PID_VARIABLE, Inbox, ServiceRuntime
@@ -267,61 +266,51 @@ def _run_local(
 
     # Ctrl-C and SIGTERM only set a flag that the loop reads: an exception raised at an arbitrary point could land
     # inside a queue's lock or the Zenoh session's close and hang the launcher. A second signal stops at once.
-    interrupted = threading.Event()
-
-    def request_stop(signum: int, frame: object) -> None:
-        if interrupted.is_set():
-            raise KeyboardInterrupt
-        interrupted.set()
-
-    # Python lets only the main thread set signal handlers; elsewhere (dcrl.train from a thread) the caller's stay.
-    signals = (signal.SIGINT, signal.SIGTERM) if threading.current_thread() is threading.main_thread() else ()
-    previous_handlers = {signum: signal.signal(signum, request_stop) for signum in signals}
-    try:
-        local.start(resume)  # inside the try: whatever happens from here on, `finally` stops every service
-        with ServiceRuntime("launcher", "0", Keys(local.run), session) as runtime:
-            statuses = Inbox("launcher status", capacity=1024)
-            runtime.subscribe(runtime.keys.all_status, statuses.callback)
-            progress = Progress()
-            table = ProgressTable(DISTRIBUTED_COLUMNS, file=out)  # coloured on a terminal, plain text in a log
-            next_line = time.monotonic() + progress_interval
-            try:
-                while not runtime.should_stop() and not interrupted.is_set():
-                    message = statuses.get(timeout=0.2)
-                    while message is not None:
-                        status = runtime.rejections.decode(decode_status, message)
-                        if status is not None:
-                            progress.add(status)
-                        message = statuses.get_nowait()
-                    if time.monotonic() >= next_line:
-                        next_line += progress_interval
-                        progress.show(table)
-                    for event in local.supervisor.poll():
-                        say(f"{event.child} {event.what}: {event.detail}")
-                        progress.restarts = local.supervisor.restarts
-                    # Its own rejections (status messages it could not decode) and the restarts, for monitors.
-                    runtime.publish_status({"restarts": float(local.supervisor.restarts)})
-                    if local.supervisor.finished("learner"):
-                        log.info("the learner finished: stopping the run")
-                        runtime.publish_stop("done")
-                        break
-                    early = [c.name for c in local.supervisor.children.values() if c.finished or c.gave_up]
-                    if early:
-                        code = 1
-                        say(f"{', '.join(early)} stopped for good; logs in {path / 'logs'}")
-                        runtime.publish_stop("a service exited")
-                        break
-            except KeyboardInterrupt:
-                interrupted.set()
-            if interrupted.is_set():
-                say("interrupted: stopping every service (each checkpoints as it stops)")
-                runtime.publish_stop("interrupted by user")
-                code = 130
-            progress.show(table)
-    finally:
-        local.stop()
-        for signum, handler in previous_handlers.items():
-            signal.signal(signum, handler)
+    interrupted = StopRequest()
+    with handling_stop_signals(interrupted):
+        try:
+            local.start(resume)  # inside the try: whatever happens from here on, `finally` stops every service
+            with ServiceRuntime("launcher", "0", Keys(local.run), session) as runtime:
+                statuses = Inbox("launcher status", capacity=1024)
+                runtime.subscribe(runtime.keys.all_status, statuses.callback)
+                progress = Progress()
+                table = ProgressTable(DISTRIBUTED_COLUMNS, file=out)  # coloured on a terminal, plain text in a log
+                next_line = time.monotonic() + progress_interval
+                try:
+                    while not runtime.should_stop() and not interrupted.requested:
+                        message = statuses.get(timeout=0.2)
+                        while message is not None:
+                            status = runtime.rejections.decode(decode_status, message)
+                            if status is not None:
+                                progress.add(status)
+                            message = statuses.get_nowait()
+                        if time.monotonic() >= next_line:
+                            next_line += progress_interval
+                            progress.show(table)
+                        for event in local.supervisor.poll():
+                            say(f"{event.child} {event.what}: {event.detail}")
+                            progress.restarts = local.supervisor.restarts
+                        # Its own rejections (status messages it could not decode) and the restarts, for monitors.
+                        runtime.publish_status({"restarts": float(local.supervisor.restarts)})
+                        if local.supervisor.finished("learner"):
+                            log.info("the learner finished: stopping the run")
+                            runtime.publish_stop("done")
+                            break
+                        early = [c.name for c in local.supervisor.children.values() if c.finished or c.gave_up]
+                        if early:
+                            code = 1
+                            say(f"{', '.join(early)} stopped for good; logs in {path / 'logs'}")
+                            runtime.publish_stop("a service exited")
+                            break
+                except KeyboardInterrupt:
+                    interrupted.request("KeyboardInterrupt")
+                if interrupted.requested:
+                    say("interrupted: stopping every service (each checkpoints as it stops)")
+                    runtime.publish_stop("interrupted by user")
+                    code = 130
+                progress.show(table)
+        finally:
+            local.stop()
     summary = path / "metrics.csv"
     if summary.is_file():
         say(f"metrics: {summary}")

@@ -26,6 +26,7 @@ from dcrl.core.agent.rollout import ExplorationNoise, run_episode
 from dcrl.core.config import RunConfig
 from dcrl.core.data import CurriculumState, PolicySnapshot
 from dcrl.core.envs import make_env
+from dcrl.core.signals import install_stop_handlers
 from dcrl.core.strategies import strategy_parts
 from dcrl.protocol import (
     EPISODE_QOS,
@@ -343,8 +344,7 @@ def run_actor_group(
     for index in range(count):
         supervisor.add(f"actor {first_id + index}", starter(first_id + index))
     stop_signal: list[int] = []
-    signal.signal(signal.SIGINT, lambda signum, _frame: stop_signal.append(signum))
-    signal.signal(signal.SIGTERM, lambda signum, _frame: stop_signal.append(signum))
+    install_stop_handlers(stop_signal.append)  # for the life of the `dcrl actor` process: nothing to restore
     supervisor.start_all()
     while not supervisor.all_exited and not stop_signal:
         time.sleep(0.2)

@@ -11,6 +11,7 @@ import contextlib
 import json
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -44,11 +45,18 @@ ContinueOption = Annotated[
 ]
 
 
-def asked_intent(resume: bool, continue_run: bool, run_dir: Path | None) -> Intent:
-    """What --resume and --continue ask of a service (--resume first); either needs --run-dir."""
-    if (resume or continue_run) and run_dir is None:
-        raise fail("--resume and --continue need --run-dir: the run folder that holds the checkpoint")
-    return Intent.asked(resume, continue_run)
+@dataclass(frozen=True)
+class ResumeOptions:
+    """--resume and --continue, which the learner and the curriculum take: a group of options, as `ServiceOptions`."""
+
+    resume: ResumeServiceOption = False
+    continue_run: ContinueOption = False
+
+    def intent(self, run_dir: Path | None) -> Intent:
+        """What they ask of a service (--resume first); either needs --run-dir."""
+        if (self.resume or self.continue_run) and run_dir is None:
+            raise fail("--resume and --continue need --run-dir: the run folder that holds the checkpoint")
+        return Intent.asked(self.resume, self.continue_run)
 
 
 def session_config(
@@ -133,8 +141,7 @@ def given_run_dir(given: GivenSettings) -> Path | None:
 def learner(
     ctx: typer.Context,
     service: ServiceOptions,
-    resume: ResumeServiceOption = False,
-    continue_run: ContinueOption = False,
+    resume_options: ResumeOptions,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run already in --run-dir.")] = False,
 ) -> None:
     """The DDPG + HER learner: takes episodes, trains at the samples-per-insert ratio, broadcasts weights,
@@ -145,7 +152,7 @@ def learner(
 
     given = given_settings(ctx)
     run_dir = given_run_dir(given)
-    intent = asked_intent(resume, continue_run, run_dir)
+    intent = resume_options.intent(run_dir)
     resuming = run_dir is not None and resumes(run_dir, Mode.LEARNER, intent)
     config, keys, session = service_setup(service, given, run_dir if resuming else None)
     path = run_dir or config.run_dir or default_run_dir(config)
@@ -174,8 +181,7 @@ def learner(
 def curriculum(
     ctx: typer.Context,
     service: ServiceOptions,
-    resume: ResumeServiceOption = False,
-    continue_run: ContinueOption = False,
+    resume_options: ResumeOptions,
 ) -> None:
     """The curriculum: goal buffers, density models, exploration goals and epsilon, published on every change.
 
@@ -186,7 +192,7 @@ def curriculum(
 
     given = given_settings(ctx)
     run_dir = given_run_dir(given)
-    intent = asked_intent(resume, continue_run, run_dir)
+    intent = resume_options.intent(run_dir)
     resuming = run_dir is not None and resumes(run_dir, Mode.CURRICULUM, intent)
     config, keys, session = service_setup(service, given, run_dir if resuming else None)
     with contextlib.ExitStack() as held:

@@ -247,7 +247,8 @@ def _ignore_time_limit_warning() -> None:
     """In a run's process before it execs: ignore SIGUSR2, which an ignored signal stays across exec (the services
     the run starts inherit it too). Slurm sends it, as submitit asks, to every process of a job near its time limit;
     submitit's handler in the job process then stops the run with SIGTERM (`RunJob.checkpoint`), which writes its
-    checkpoint. SIGUSR2's default action would kill the run first, checkpoint unwritten."""
+    checkpoint. SIGUSR2's default action would kill the run first, checkpoint unwritten. Not
+    `dcrl.core.signals`: a Python handler does not survive exec, and SIG_IGN does, with nothing to restore."""
     signal.signal(signal.SIGUSR2, signal.SIG_IGN)
 
 

@@ -28,6 +28,7 @@ from dcrl.app.experiment.state import StateFile, holder_text, lock_path, run_hol
 from dcrl.app.experiment.status import RunState, counted_runs, failure_reason, status_of
 from dcrl.core.errors import ConfigError
 from dcrl.core.files import lock_holder
+from dcrl.core.signals import handling_stop_signals
 
 # submitit's LocalExecutor stops a job after 2 minutes unless told otherwise; a run of the grid may take days.
 LOCAL_TIMEOUT_MIN = 60 * 24 * 30
@@ -129,7 +130,7 @@ def run_queue(
     signals: list[int] = []
     submitit_executor = _submitit_local_executor(grid) if executor is Executor.SUBMITIT_LOCAL else None
 
-    def on_signal(signum: int, frame: object) -> None:
+    def on_signal(signum: int) -> None:
         signals.append(signum)
         if len(signals) == 1:
             return  # the loop stops the runs
@@ -140,9 +141,8 @@ def run_queue(
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGTERM if len(signals) == 2 else signal.SIGKILL)
 
-    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
     stopping = False
-    try:
+    with handling_stop_signals(on_signal):
         while pending or running:
             if signals and not stopping:
                 stopping = True
@@ -177,9 +177,6 @@ def run_queue(
                 outcomes[launched.run.name] = outcome
                 _report(grid, launched.run, outcome, code, time.monotonic() - launched.started)
             time.sleep(0.2)
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
     return print_summary(grid, summarized or runs, outcomes, elsewhere, interrupted=stopping)
 
 
