@@ -30,7 +30,7 @@ import numpy as np
 import zenoh
 
 from dcrl.app.launch import free_loopback_port
-from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.config import RunConfig
 from dcrl.core.data import Episode
 from dcrl.protocol import Keys, Status, decode_status
 from dcrl.protocol.session import SessionConfig, open_session
@@ -62,14 +62,20 @@ QUICK_SCHEDULE: dict[str, Any] = {
 """The schedule of `quick_config`: a low samples-per-insert ratio, frequent tests and broadcasts."""
 
 
+def single_worker(**settings: Any) -> RunConfig:
+    """The `single-worker` preset with `settings` (config.json's layout: a section as a dict) on top: batches of 256,
+    epochs of 5,000 env steps, what a test trains in seconds where `RunConfig()`'s paper schedule would take hours."""
+    return RunConfig.from_preset("single-worker", settings)
+
+
 def quick_config(seed: int = 3, alpha: float = 0.5, **schedule: Any) -> RunConfig:
     """FetchReach with `QUICK_SCHEDULE` and refits every 2 episodes: a run whose services are under way in seconds;
     `schedule` replaces settings of the schedule."""
-    return RunConfig(
+    return single_worker(
         env_id="FetchReach-v4",
         seed=seed,
-        curriculum=CurriculumConfig(alpha=alpha, refit_every_episodes=2),
-        schedule=ScheduleConfig(**{**QUICK_SCHEDULE, **schedule}),
+        curriculum={"alpha": alpha, "refit_every_episodes": 2},
+        schedule={**QUICK_SCHEDULE, **schedule},
     )
 
 

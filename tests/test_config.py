@@ -35,8 +35,33 @@ def test_defaults_hold_the_paper_setup():
     assert config.curriculum.alpha == 0.5
     assert (config.curriculum.selected_goals, config.curriculum.augmented_goals) == (256, 128)
     assert config.curriculum.augmentation_radius == 0.03
-    assert config.replay.capacity == 1_000_000 and config.replay.relabel_probability == pytest.approx(0.8)
+    assert config.replay.capacity == 16 * 10**6 and config.replay.relabel_probability == pytest.approx(0.8)
+    # The paper's 16 workers, one update of 16 x 256 (+ 16 x 128 augmented) every 40th of a cycle of 1,600 env steps:
+    assert (config.ddpg.batch_size, config.curriculum.augmented_transitions) == (4096, 2048)
+    assert config.schedule.samples_per_insert == pytest.approx(40 * 4096 / 1600)
+    assert (config.schedule.eval_every_env_steps, config.schedule.eval_episodes) == (80_000, 160)
+    assert config.curriculum.refit_every_episodes == 1600 and config.preset == "paper"
+
+
+def test_run_config_is_what_dcrl_train_runs():
+    """`dcrl.train(RunConfig())` trains what `dcrl train` without flags does: the CLI's default preset changes
+    nothing of RunConfig's defaults, for every task."""
+    from dcrl.app.cli.config_flags import build_config
+    from dcrl.core.envs import TASKS
+
+    for env_id in TASKS:
+        given = {"env_id": env_id}
+        assert build_config(None, given, actors_share_machine=True) == RunConfig(env_id=env_id).resolved(
+            actors_share_machine=True
+        )
+
+
+def test_the_single_worker_preset_is_one_worker_of_openai_baselines_her():
+    config = RunConfig.from_preset("single-worker").resolved()
+    assert (config.ddpg.batch_size, config.curriculum.augmented_transitions) == (256, 128)
     assert config.schedule.samples_per_insert == pytest.approx(40 * 256 / 100)
+    assert (config.schedule.eval_every_env_steps, config.schedule.min_replay_transitions) == (5000, 100)
+    assert (config.curriculum.refit_every_episodes, config.replay.capacity) == (20, 10**6)
 
 
 def test_alpha_defaults_to_the_task():

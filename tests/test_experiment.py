@@ -742,6 +742,7 @@ def interrupted(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Interrupte
 
 
 @pytest.mark.slow  # six `dcrl train` processes: about 2 minutes on 2 loaded cores
+@pytest.mark.process  # its module fixture runs the queue as processes
 def test_an_interrupted_grid_resumes_and_finishes_every_run_exactly_once(interrupted):
     grid = load_grid(interrupted.grid_file)
     out = grid.out
@@ -872,6 +873,7 @@ def submitted(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Submitted]:
         kill_locked_runs(load_grid(grid_file).out)
 
 
+@pytest.mark.process  # its module fixture runs the queue as processes
 def test_the_submitit_local_executor_runs_each_run_as_a_job_and_records_it(submitted):
     assert submitted.code == 0, submitted.output
     grid = load_grid(submitted.grid_file)
@@ -886,6 +888,7 @@ def test_the_submitit_local_executor_runs_each_run_as_a_job_and_records_it(submi
     assert submitted.output.splitlines()[-1] == f"{submitted.grid_file}: 2 runs: 2 finished"
 
 
+@pytest.mark.process  # its module fixture runs the queue as processes
 def test_status_of_the_finished_grid(submitted):
     result = invoke("status", submitted.grid_file)
     assert result.exit_code == 0, result.output

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from dcrl.app.serial import SerialTrainer
 from dcrl.core import data
-from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig, Strategy
+from dcrl.core.config import RunConfig, Strategy
 from dcrl.core.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks
 from dcrl.core.envs import make_env
 from dcrl.core.envs.geometry import SceneGeometry, bounding_rectangle, box_extent, scene_geometry
@@ -41,7 +41,7 @@ from dcrl.core.runs import RunFolder, read_metrics
 from dcrl.services.curriculum.service import CurriculumService
 from dcrl.services.runtime import LatestSlot, Rejections
 
-from .harness import Monitor, ProcessOwner, Services, wait_until
+from .harness import Monitor, ProcessOwner, Services, single_worker, wait_until
 
 TABLE = (1.05, 1.55, 0.4, 1.1)
 HEIGHT = 0.4
@@ -201,7 +201,7 @@ def test_each_payload_publishes_its_own_exploration_goals():
 def test_a_strategy_before_its_first_fit_publishes_no_exploration_goals(strategy):
     from dcrl.services.curriculum import make_goal_strategy
 
-    state = make_goal_strategy(RunConfig(env_id="FetchPush-v4", curriculum=CurriculumConfig(strategy=strategy))).state()
+    state = make_goal_strategy(single_worker(env_id="FetchPush-v4", curriculum={"strategy": strategy})).state()
     view = recorder(strategy=strategy.value).close_epoch(state, 1, 50)
     assert view.exploration_goals.shape == (0, 3) and view.strategy == strategy.value
 
@@ -513,13 +513,11 @@ def service(run_dir: Path | None, config: RunConfig) -> CurriculumService:
 
 def epochs_of_600_steps(config: RunConfig) -> RunConfig:
     """`config` with epochs of 12 FetchReach episodes: a test result closes one once 6 have arrived since the last."""
-    return dataclasses.replace(config, schedule=ScheduleConfig(eval_every_env_steps=600))
+    return dataclasses.replace(config, schedule=dataclasses.replace(config.schedule, eval_every_env_steps=600))
 
 
 def test_the_curriculum_service_writes_a_view_on_each_test_result_and_resumes_its_open_epoch(tmp_path):
-    config = epochs_of_600_steps(
-        RunConfig(env_id="FetchReach-v4", seed=1, curriculum=CurriculumConfig(refit_every_episodes=2))
-    )
+    config = epochs_of_600_steps(single_worker(env_id="FetchReach-v4", seed=1, curriculum={"refit_every_episodes": 2}))
     rng = np.random.default_rng(0)
     first = service(tmp_path, config)
     for _ in range(12):
@@ -558,7 +556,7 @@ def test_a_curriculum_service_without_a_run_folder_records_and_writes_nothing(tm
     monkeypatch.chdir(tmp_path)
     # Nothing to record views for: no time spent on them either (the first would build an env to read the scene).
     monkeypatch.setattr("dcrl.core.goal_scatter.scene_geometry", lambda env_id: pytest.fail("read the scene"))
-    curriculum = service(None, RunConfig(env_id="FetchReach-v4"))
+    curriculum = service(None, single_worker(env_id="FetchReach-v4"))
     curriculum.take_episode(reach_episode(np.random.default_rng(1)))
     curriculum.take_test_result(data.TestResult(env_steps=50, success_rate=0.0, episodes=1, policy_version=1))
     assert list(tmp_path.iterdir()) == [] and curriculum.goal_recorder is None
@@ -567,9 +565,7 @@ def test_a_curriculum_service_without_a_run_folder_records_and_writes_nothing(tm
 def test_a_real_curriculum_process_writes_a_view_when_a_test_result_arrives(processes: ProcessOwner, tmp_path):
     from dcrl.protocol import encode_episode, encode_test_result
 
-    config = epochs_of_600_steps(
-        RunConfig(env_id="FetchReach-v4", seed=4, curriculum=CurriculumConfig(refit_every_episodes=2))
-    )
+    config = epochs_of_600_steps(single_worker(env_id="FetchReach-v4", seed=4, curriculum={"refit_every_episodes": 2}))
     services = Services(config, tmp_path, processes)
     (tmp_path / "config.json").write_text(json.dumps(config.to_dict()))
     services.spawn("curriculum", services.command("curriculum", "--run-dir", str(tmp_path / "run")))

@@ -10,7 +10,7 @@ import torch
 
 from dcrl.core.agent import Policy, RunningNormalizer
 from dcrl.core.agent.policy import weight_templates
-from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.core.config import DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.core.data import Episode
 from dcrl.core.envs import make_reward_function, task_spec
 from dcrl.core.strategy_config import CherConfig
@@ -21,6 +21,8 @@ from dcrl.services.learner import (
     SamplesPerInsertLimiter,
     TransitionBatch,
 )
+
+from .harness import single_worker
 
 torch.set_num_threads(1)
 
@@ -61,11 +63,9 @@ def random_batch(rng: np.random.Generator, size: int = 64) -> TransitionBatch:
 
 
 def small_config(seed: int = 0, **curriculum: object) -> RunConfig:
-    return RunConfig(
-        seed=seed,
+    return dataclasses.replace(
+        single_worker(seed=seed, replay={"capacity": 50 * 20}, curriculum={"augmented_transitions": 16, **curriculum}),
         ddpg=SMALL_NETS,
-        replay=ReplayConfig(capacity=50 * 20),
-        curriculum=CurriculumConfig(augmented_transitions=16, **curriculum),  # type: ignore[arg-type]
     )
 
 

@@ -19,22 +19,25 @@ from pathlib import Path
 
 import pytest
 
-from dcrl.core.config import CurriculumConfig, RunConfig, ScheduleConfig
+from dcrl.core.config import RunConfig
 from dcrl.services.runtime import Recall
 
-from .harness import Monitor, ProcessOwner, Services, wait_until
+from .harness import Monitor, ProcessOwner, Services, single_worker, wait_until
 
 
 def config_that_publishes_the_curriculum_once() -> RunConfig:
     """FetchReach; no refit and no test for 10**6 episodes and env steps: after its first fit (version 1, with the
     first episodes) the curriculum publishes nothing more."""
-    return RunConfig(
+    return single_worker(
         env_id="FetchReach-v4",
         seed=3,
-        curriculum=CurriculumConfig(alpha=0.5, refit_every_episodes=10**6),
-        schedule=ScheduleConfig(
-            total_env_steps=1_000_000, samples_per_insert=8.0, eval_every_env_steps=10**6, broadcast_every_updates=10
-        ),
+        curriculum={"alpha": 0.5, "refit_every_episodes": 10**6},
+        schedule={
+            "total_env_steps": 1_000_000,
+            "samples_per_insert": 8.0,
+            "eval_every_env_steps": 10**6,
+            "broadcast_every_updates": 10,
+        },
     )
 
 

@@ -44,10 +44,11 @@ def test_the_paper_preset_is_the_paper_regime_of_16_workers():
     assert config.mega.refit_every_episodes == RunConfig().mega.refit_every_episodes  # MEGA's is its own
 
 
-def test_the_single_worker_preset_is_the_built_in_defaults():
-    preset = RunConfig.from_preset("single-worker", {"env_id": "FetchSlide-v4"}).resolved()
-    plain = dataclasses.replace(RunConfig(env_id="FetchSlide-v4"), preset="single-worker").resolved()
-    assert preset == plain
+def test_the_paper_preset_is_the_built_in_defaults():
+    assert (
+        RunConfig.from_preset("paper", {"env_id": "FetchSlide-v4"}).resolved()
+        == RunConfig(env_id="FetchSlide-v4").resolved()
+    )
 
 
 def test_presets_layer_under_the_config_file_and_the_flags(tmp_path):

@@ -12,13 +12,15 @@ from typer.testing import CliRunner
 
 from dcrl.app.cli import app
 from dcrl.app.serial import SerialTrainer
-from dcrl.core.config import RunConfig, ScheduleConfig, Strategy
+from dcrl.core.config import RunConfig, Strategy
 from dcrl.core.metrics import METRIC_COLUMNS
 from dcrl.core.runs import read_metrics
 
+from .harness import single_worker
+
 
 def small_config(env_id: str = "FetchPush-v4", seed: int = 5) -> RunConfig:
-    return RunConfig(env_id=env_id, seed=seed, schedule=ScheduleConfig(total_env_steps=1000, eval_episodes=2))
+    return single_worker(env_id=env_id, seed=seed, schedule={"total_env_steps": 1000, "eval_episodes": 2})
 
 
 def first_transitions_and_weights(config: RunConfig):

@@ -16,13 +16,13 @@ import numpy as np
 import zenoh
 
 from dcrl.core.agent.policy import weight_templates
-from dcrl.core.config import RunConfig, ScheduleConfig
+from dcrl.core.config import RunConfig
 from dcrl.core.data import NormalizerStats, PolicySnapshot
 from dcrl.core.data import TestResult as Result
 from dcrl.protocol import Keys, encode_episode, encode_policy, encode_test_result
 from dcrl.services.actor.following import MAX_CLOCK_SKEW_MS, Verdict, live_learner, policy_verdict
 
-from .harness import Monitor, ProcessOwner, Services, quick_config
+from .harness import Monitor, ProcessOwner, Services, quick_config, single_worker
 from .test_goal_scatter import reach_episode
 
 NOW = 1_800_000_000_000  # ms since the epoch, a moment in 2027
@@ -67,7 +67,7 @@ def test_a_learner_incarnation_token_names_its_incarnation_and_no_other_key_does
 
 def fast_config() -> RunConfig:
     """FetchReach with frequent broadcasts and no evaluation in the test's time: only the policies matter here."""
-    return quick_config(seed=5, eval_every_env_steps=1_000_000, eval_episodes=ScheduleConfig().eval_episodes)
+    return quick_config(seed=5, eval_every_env_steps=1_000_000, eval_episodes=single_worker().schedule.eval_episodes)
 
 
 def forged_policy(config: RunConfig, incarnation: int, version: int) -> bytes:
@@ -154,7 +154,9 @@ def test_a_forged_policy_never_pins_the_actors_and_a_restarted_learner_is_follow
 
 def test_forged_test_results_neither_stall_the_curriculum_nor_close_its_epochs(processes: ProcessOwner, tmp_path):
     # Epochs of 12 FetchReach episodes (600 env steps): a test result closes one once 6 have arrived since the last.
-    config = dataclasses.replace(fast_config(), schedule=ScheduleConfig(eval_every_env_steps=600))
+    config = dataclasses.replace(
+        fast_config(), schedule=dataclasses.replace(single_worker().schedule, eval_every_env_steps=600)
+    )
     services = Services(config, tmp_path, processes, router=True)
     services.start_router()
     # With a run folder, as `dcrl train` starts it: closing an epoch draws its goal view and writes a checkpoint.

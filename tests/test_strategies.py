@@ -23,15 +23,17 @@ from dcrl.core.agent.goals import (
 )
 from dcrl.core.agent.policy import Policy, weight_templates
 from dcrl.core.agent.rollout import ExplorationNoise, run_episode
-from dcrl.core.config import CurriculumConfig, DDPGConfig, ReplayConfig, RunConfig, Strategy
+from dcrl.core.config import DDPGConfig, RunConfig, Strategy
 from dcrl.core.data import CurriculumState, DensityGoals, Episode, GoalCandidates, MatchedTasks, TrajectoryDensity
 from dcrl.core.envs import make_env, make_reward_function, place_task, task_spec
 from dcrl.core.errors import ConfigError
 from dcrl.core.strategies import STRATEGY_PARTS, GoalSource, strategy_parts
-from dcrl.core.strategy_config import CherConfig, MegaConfig
+from dcrl.core.strategy_config import CherConfig
 from dcrl.protocol import WeightMismatchError, decode_curriculum, decode_policy, encode_curriculum, encode_policy
 from dcrl.services.curriculum import make_goal_strategy
 from dcrl.services.learner import Learner
+
+from .harness import single_worker
 
 torch.set_num_threads(1)
 
@@ -41,8 +43,12 @@ SMALL_NETS = DDPGConfig(hidden_size=32, hidden_layers=2, batch_size=64)
 
 def config_of(strategy: Strategy, **sections: object) -> RunConfig:
     return dataclasses.replace(
-        RunConfig(ddpg=SMALL_NETS, replay=ReplayConfig(capacity=50 * 40), mega=MegaConfig(refit_every_episodes=2)),
-        curriculum=CurriculumConfig(strategy=strategy, refit_every_episodes=2),
+        single_worker(
+            replay={"capacity": 50 * 40},
+            mega={"refit_every_episodes": 2},
+            curriculum={"strategy": strategy, "refit_every_episodes": 2},
+        ),
+        ddpg=SMALL_NETS,
         **sections,  # type: ignore[arg-type]
     )
 

@@ -12,32 +12,28 @@ from __future__ import annotations
 import pytest
 
 from dcrl.core.config import (
-    CurriculumConfig,
-    DDPGConfig,
     RunConfig,
-    ScheduleConfig,
     Strategy,
 )
-from dcrl.core.strategy_config import HggConfig, MegaConfig, MepConfig
 
-from .harness import Monitor, Services
+from .harness import Monitor, Services, single_worker
 
 
 def strategy_config(strategy: Strategy) -> RunConfig:
-    return RunConfig(
+    return single_worker(
         env_id="FetchPush-v4",
         seed=4,
-        ddpg=DDPGConfig(hidden_size=64, hidden_layers=2, batch_size=128),
-        curriculum=CurriculumConfig(strategy=strategy, refit_every_episodes=2),
-        mega=MegaConfig(published_candidates=200, refit_every_episodes=2),
-        hgg=HggConfig(tasks_per_match=4, distance_resets=50),
-        mep=MepConfig(refit_every_episodes=8, trajectories=50),
-        schedule=ScheduleConfig(
-            total_env_steps=1_000_000,
-            samples_per_insert=4.0,
-            eval_every_env_steps=100_000,
-            broadcast_every_updates=5,
-        ),
+        ddpg={"hidden_size": 64, "hidden_layers": 2, "batch_size": 128},
+        curriculum={"strategy": strategy, "refit_every_episodes": 2},
+        mega={"published_candidates": 200, "refit_every_episodes": 2},
+        hgg={"tasks_per_match": 4, "distance_resets": 50},
+        mep={"refit_every_episodes": 8, "trajectories": 50},
+        schedule={
+            "total_env_steps": 1_000_000,
+            "samples_per_insert": 4.0,
+            "eval_every_env_steps": 100_000,
+            "broadcast_every_updates": 5,
+        },
     )
 
 

@@ -1,7 +1,8 @@
 """One typed configuration for a run: every service and the serial trainer are built from a `RunConfig`.
 
-Defaults hold the paper's setup (Section V.B) with one worker's schedule (the `single-worker` preset, docs/usage.md,
-"Presets"). `validate` refuses a bad value at start with a message that names it and says what is allowed;
+The defaults are the paper's setup and training regime (Section V.B), the `paper` preset that `dcrl train` runs
+without --preset, so `RunConfig()` is what the command line trains; the other presets (docs/usage.md, "Presets")
+change some of them. `validate` refuses a bad value at start with a message that names it and says what is allowed;
 `from_dict` refuses unknown keys the same way, so a typo in a config file is an error, not a silently ignored
 setting. The baselines' sections are declared in `dcrl/core/strategy_config.py`; what `device` and
 `ddpg.precision` stand for on this machine is resolved by `dcrl/core/device.py`.
@@ -84,8 +85,10 @@ class DDPGConfig:
     actor_lr: float = setting(1e-3, "Adam learning rate of the actor.", number_above(0))
     critic_lr: float = setting(1e-3, "Adam learning rate of the critic.", number_above(0))
     action_l2: float = setting(1.0, "L2 penalty on the actor's actions.", number_at_least(0))
-    batch_size: int = setting(256, "HER-relabeled replay transitions per update.", integer_at_least(1))
-    """Augmented transitions (curriculum.augmented_transitions) come on top."""
+    batch_size: int = setting(4096, "HER-relabeled replay transitions per update.", integer_at_least(1))
+    """The paper's 16 MPI workers average the gradients of 256 transitions each, so one of its updates is
+    effectively 16 x 256 = 4,096 HER-relabeled transitions: one learner runs that update directly. Augmented
+    transitions (curriculum.augmented_transitions) come on top."""
     clip_observation: float = setting(200.0, "Raw observations and goals are clipped to +- this.", number_above(0))
     normalizer_clip: float = setting(5.0, "Normalized inputs are clipped to +- this.", number_above(0))
     normalizer_eps: float = setting(0.01, "Lower bound of the normalizers' standard deviation.", number_above(0))
@@ -104,8 +107,11 @@ class DDPGConfig:
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    capacity: int = setting(1_000_000, "Replay transitions; whole old episodes go first.", integer_at_least(1))
-    """RunConfig.validate also asks for at least one whole episode of the task."""
+    capacity: int = setting(16_000_000, "Replay transitions; whole old episodes go first.", integer_at_least(1))
+    """Each of the paper's 16 workers keeps 10^6 transitions of its own 1/16 of the episodes, so its replay first
+    evicts at 16 x 10^6 env steps in all, past every run of the paper; one buffer of 16 x 10^6 evicts when they
+    would. Its arrays are allocated lazily, so memory grows with the transitions stored (docs/strategies.md).
+    RunConfig.validate also asks for at least one whole episode of the task."""
     her_k: int = setting(
         4, "HER future ratio k: relabel with probability 1 - 1/(1 + k).", integer_at_least(0, " (0 turns HER off)")
     )
@@ -156,20 +162,20 @@ class CurriculumConfig:
     (0.25-0.32 for 1000 goals on a table) ranks the edge of the desired distribution first; 0.1 is so narrow that KDE
     noise ranks interior goals alongside it (benchmarks/ranking_bandwidth.py, docs/results.md)."""
     refit_every_episodes: int = setting(
-        20, "Episodes between refits of DCRL's density models and goal selection.", integer_at_least(1)
+        1600, "Episodes between refits of DCRL's density models and goal selection.", integer_at_least(1)
     )
-    """The paper selects exploration goals at the beginning of every epoch: 1,600 episodes under the paper preset,
-    whose value it is; the single-worker preset's 20 is a fifth of its 100-episode epoch (docs/strategies.md)."""
+    """The paper selects exploration goals at the beginning of every epoch (Section IV.A): 50 cycles of 32
+    episodes; the single-worker preset's 20 is a fifth of its 100-episode epoch (docs/strategies.md)."""
     test_success_window: int = setting(160, "Latest test episodes p_s of epsilon is measured on.", integer_at_least(1))
-    """160 is the paper's test episodes per epoch: one epoch of the paper preset, 16 epochs of 10
-    (TestSuccessWindow in services/curriculum/success.py says why)."""
+    """160 is the paper's test episodes per epoch: one epoch of the paper's schedule, 16 epochs of the single-worker
+    preset's 10 (TestSuccessWindow in services/curriculum/success.py says why)."""
     achieved_goals_per_episode: int = setting(
         10, "Evenly spaced achieved goals of each episode added to the buffer.", integer_at_least(1)
     )
     """First and last included, so that the 1000 goals span about 100 episodes instead of the last 20
     (services/curriculum/strategy.py)."""
     augmented_transitions: int = setting(
-        128, "Transitions per update relabeled with goals of B_ag u B_aug.", integer_at_least(1)
+        2048, "Transitions per update relabeled with goals of B_ag u B_aug.", integer_at_least(1)
     )
     goal_exploration: bool = setting(True, "Ablation GE: pursue exploration goals with probability epsilon.", boolean())
     goal_augmentation: bool = setting(True, "Ablation GA: add B_aug to B_ag.", boolean())
@@ -189,17 +195,22 @@ class ActorConfig:
 
 @dataclass(frozen=True)
 class ScheduleConfig:
-    total_env_steps: int = setting(200_000, "Env-step budget of the run.", integer_at_least(1), flag="--steps")
+    total_env_steps: int = setting(2_000_000, "Env-step budget of the run.", integer_at_least(1), flag="--steps")
     samples_per_insert: float = setting(102.4, "Replay samples drawn per inserted transition.", number_above(0))
-    """The paper's 40 updates x 256 per 2 x 50 env steps per worker."""
+    """The paper's 40 updates x 256 per 2 x 50 env steps per worker: 40 x 4,096 / 1,600 = 102.4 in all, the same
+    ratio in 16x larger and 16x rarer updates."""
     min_replay_transitions: int = setting(
-        100, "Transitions the learner waits for before its first update.", integer_at_least(1)
+        1600, "Transitions the learner waits for before its first update.", integer_at_least(1)
     )
+    """The paper's first update waits for a whole cycle (32 episodes) of experience."""
     eval_every_env_steps: int = setting(
-        5000, "Env steps per epoch: one test of the deterministic policy.", integer_at_least(1), flag="--eval-every"
+        80_000, "Env steps per epoch: one test of the deterministic policy.", integer_at_least(1), flag="--eval-every"
     )
-    eval_episodes: int = setting(10, "Test episodes per epoch.", integer_at_least(1))
+    """The paper's epoch: 50 cycles of 32 episodes, 1,600 episodes of 50 steps."""
+    eval_episodes: int = setting(160, "Test episodes per epoch.", integer_at_least(1))
+    """16 workers x 10 test episodes."""
     broadcast_every_updates: int = setting(40, "Updates between weight broadcasts.", integer_at_least(1))
+    """The paper's workers get new weights after every cycle of 40 updates."""
     checkpoint_every_env_steps: int = setting(50_000, "Env steps between checkpoints.", integer_at_least(1))
     resume_every_env_steps: int = setting(
         15_000, "Env steps between resume checkpoints: the most a crash loses.", integer_at_least(1)
@@ -237,12 +248,12 @@ class RunConfig:
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     run_dir: Path | None = setting(None, "Run folder.", a_path(), unset="runs/<env>-<strategy>-s<seed>-<time>")
     preset: str = setting(
-        "single-worker",
+        DEFAULT_PRESET,
         "Training schedule, a file in dcrl/core/presets/.",
         text_of(", ".join(preset_names()), lambda name: name in preset_names()),
     )
-    """The shipped schedule these settings started from; the defaults above are `single-worker`, and the command
-    line's is `DEFAULT_PRESET`. `RunConfig.from_preset` layers a preset's settings and records its name."""
+    """The shipped schedule these settings started from; the defaults above are `DEFAULT_PRESET`'s, the command
+    line's. `RunConfig.from_preset` layers a preset's settings and records its name."""
     torch_threads: int | None = setting(
         None, "The learner's intra-op torch threads.", integer_at_least(1), unset="automatic"
     )

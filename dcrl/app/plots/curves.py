@@ -12,7 +12,6 @@ import numpy as np
 
 from dcrl.app.plots.grouping import EmptyRunError, Run, curve_labels, group_runs, read_run
 from dcrl.core.config import RunConfig
-from dcrl.core.presets import preset_settings
 
 
 @dataclass(frozen=True)
@@ -171,7 +170,7 @@ def preset_epoch_env_steps(run_dirs: Sequence[Path]) -> int:
     epochs = set()
     for run_dir in run_dirs:
         config = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-        epochs.add(int(preset_settings(config.preset, config.env_id)["schedule"]["eval_every_env_steps"]))
+        epochs.add(RunConfig.from_preset(config.preset, {"env_id": config.env_id}).schedule.eval_every_env_steps)
     if len(epochs) != 1:
         raise ValueError(f"the runs come from presets with different epochs ({sorted(epochs)} env steps)")
     return epochs.pop()
