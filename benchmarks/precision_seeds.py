@@ -27,21 +27,18 @@ from dcrl.core.runs import read_metrics
 
 @dataclass(frozen=True)
 class SeedRun:
+    """One run's tests, as its metrics.csv rows, with the precision and seed its config.json records."""
+
     name: str
     precision: str
     seed: int
-    env_steps: tuple[float, ...]
-    test_success: tuple[float, ...]
-    mean_q: tuple[float, ...]
-    critic_loss: tuple[float, ...]
+    rows: tuple[dict[str, float], ...]
 
     def first_reaching(self, level: float) -> float | None:
-        return next(
-            (steps for steps, success in zip(self.env_steps, self.test_success, strict=True) if success >= level), None
-        )
+        return next((row["env_steps"] for row in self.rows if row["test_success"] >= level), None)
 
-    def at(self, values: tuple[float, ...], env_steps: float) -> float | None:
-        return next((value for steps, value in zip(self.env_steps, values, strict=True) if steps == env_steps), None)
+    def at(self, column: str, env_steps: float) -> float | None:
+        return next((row[column] for row in self.rows if row["env_steps"] == env_steps), None)
 
 
 def load_run(folder: Path) -> SeedRun | None:
@@ -49,16 +46,9 @@ def load_run(folder: Path) -> SeedRun | None:
     if not config_file.is_file() or not (folder / "metrics.csv").is_file():
         return None
     config = json.loads(config_file.read_text())
-    rows = read_metrics(folder)
-    return SeedRun(
-        name=folder.name,
-        precision=config["ddpg"].get("precision", "fp32"),  # a config.json from before the setting: fp32
-        seed=int(config["seed"]),
-        env_steps=tuple(row["env_steps"] for row in rows),
-        test_success=tuple(row["test_success"] for row in rows),
-        mean_q=tuple(row["mean_q"] for row in rows),
-        critic_loss=tuple(row["critic_loss"] for row in rows),
-    )
+    # A config.json from before the setting existed records no precision: fp32 was the only one.
+    precision = config["ddpg"].get("precision", "fp32")
+    return SeedRun(folder.name, precision, int(config["seed"]), tuple(read_metrics(folder)))
 
 
 def find_runs(paths: Sequence[Path], strategy: str | None) -> list[SeedRun]:
@@ -103,8 +93,8 @@ def report(runs: list[SeedRun], levels: Sequence[float], checkpoints: Sequence[f
         reached = [run.first_reaching(level) for level in levels]
         cells = "  ".join(f"{int(steps):>9,d}" if steps is not None else f"{'-':>9}" for steps in reached)
         print(
-            f"{run.name:<28} {run.precision:>9} {run.seed:>4} {int(run.env_steps[-1]):>10,d} "
-            f"{run.test_success[-1]:>5.3f}  {cells}"
+            f"{run.name:<28} {run.precision:>9} {run.seed:>4} {int(run.rows[-1]['env_steps']):>10,d} "
+            f"{run.rows[-1]['test_success']:>5.3f}  {cells}"
         )
     print()
     precisions = sorted({run.precision for run in runs})
@@ -140,13 +130,11 @@ def report(runs: list[SeedRun], levels: Sequence[float], checkpoints: Sequence[f
             )
         print(line)
     print()
-    for name, values_of in (("mean Q", lambda run: run.mean_q), ("critic loss", lambda run: run.critic_loss)):
+    for name, column in (("mean Q", "mean_q"), ("critic loss", "critic_loss")):
         for precision in precisions:
             cells = []
             for steps in checkpoints:
-                values = [
-                    v for run in runs if run.precision == precision and (v := run.at(values_of(run), steps)) is not None
-                ]
+                values = [v for run in runs if run.precision == precision and (v := run.at(column, steps)) is not None]
                 cells.append(f"{statistics.fmean(values):7.3f} (n={len(values)})" if values else f"{'-':>7}")
             print(
                 f"{name:<11} {precision:>5} at "
