@@ -900,6 +900,7 @@ def test_status_of_the_finished_grid(submitted):
     assert again.exit_code == 0 and "2 runs already finished: skipped" in again.output
 
 
+@pytest.mark.process  # its module fixture runs the queue as processes
 def test_figures_of_the_finished_grid_write_png_pdf_and_the_markdown_table(submitted, tmp_path):
     result = invoke("figures", submitted.grid_file)
     assert result.exit_code == 0, result.output

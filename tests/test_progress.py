@@ -635,7 +635,7 @@ def test_train_help_shows_every_setting_and_every_option_with_its_default():
         assert f"Default: {shown[entry.name]}." in entries[entry.flag], (entry.name, entries[entry.flag])
         settings_seen += 1
     assert settings_seen == len(shown) > 50
-    alpha = "Default: 0.5 (paper, fast), unset: the task's (0.2 FetchSlide, else 0.5) (single-worker)."
+    alpha = "Default: unset: the task's (0.2 FetchSlide, else 0.5)."  # the task decides it under every preset
     assert alpha in entries["--alpha"]
     for own in ("--config", "--serial", "--resume", "--overwrite", "--progress-interval"):
         assert "Default: " in entries[own], entries[own]
