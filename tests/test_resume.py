@@ -113,7 +113,13 @@ def tiny(path: Path, strategy: Strategy = Strategy.DCRL, steps: int = 1200) -> R
             "curriculum": {"strategy": strategy.value, "refit_every_episodes": 4},
             "ddpg": {"batch_size": 64, "hidden_size": 32},
             "replay": {"capacity": 5000},
-            "schedule": {"total_env_steps": steps, "eval_every_env_steps": 300, "eval_episodes": 2},
+            # A quarter of the preset's updates per env step: the resume is as exact, the test 2x quicker.
+            "schedule": {
+                "total_env_steps": steps,
+                "eval_every_env_steps": 300,
+                "eval_episodes": 2,
+                "samples_per_insert": 25.6,
+            },
             "torch_threads": 1,
         },
     ).resolved()
