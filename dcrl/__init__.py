@@ -2,8 +2,9 @@
 
 The Python API, each name imported on first use (`import dcrl` loads neither torch nor the simulator):
 
-- `RunConfig`: every setting of a run (dcrl/core/config.py); `RunConfig.from_preset(name, settings)` builds one from a
-  preset (`preset_names()`, `preset_settings(name, env_id)`) with a partial config.json layout on top.
+- `RunConfig`: every setting of a run (dcrl/core/config.py), by default the paper's, as `dcrl train` runs it;
+  `RunConfig.from_preset(name, settings)` builds one from a preset (`preset_names()`, `preset_settings(name,
+  env_id)`) with a partial config.json layout on top.
 - `Strategy`, `Ranking`: the values of `curriculum.strategy` and `curriculum.ranking`.
 - `train(config, serial=True, resume=False, overwrite=False) -> TrainResult`: what `dcrl train` does (dcrl/app/api.py).
 - `load_policy(run_dir) -> (RunConfig, Policy)`: a run's deterministic policy; `dcrl.app.play.play` plays it.
