@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import subprocess
 from collections.abc import Iterator
 
@@ -23,6 +24,16 @@ PROCESS_HINT = (
 )
 
 
+MAX_WORKERS = 4
+"""`-n auto` (pyproject.toml) runs one test process per core, at most this many: each holds torch and MuJoCo, and
+a process test starts services of its own beside it."""
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """Tests of one module run in one worker (`--dist loadscope`), so a module's fixtures are built once."""
+    return max(1, min(MAX_WORKERS, len(os.sched_getaffinity(0))))
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """A test that uses the `processes` fixture, directly or through another fixture, is a `process` test."""
     for item in items:
@@ -30,16 +41,32 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.process)
 
 
-@pytest.fixture(autouse=True)
-def _fast_tier_starts_no_process(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> Iterator[None]:
+    """The guard covers fixture setup too, module- and session-scoped fixtures included: they set up inside the
+    setup of the first test that asks for them."""
+    with _fast_tier_starts_no_process(item):
+        return (yield)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
+    with _fast_tier_starts_no_process(item):
+        return (yield)
+
+
+@contextlib.contextmanager
+def _fast_tier_starts_no_process(item: pytest.Item) -> Iterator[None]:
     """Outside the `process` tier, starting a process or a Zenoh session fails the test, naming the marker."""
-    if request.node.get_closest_marker("process") is not None or request.node.get_closest_marker("slow") is not None:
+    if item.get_closest_marker("process") is not None or item.get_closest_marker("slow") is not None:
+        yield
         return
 
     popen = subprocess.Popen.__init__
+    open_session = zenoh.open
 
     def refuse(*args: object, **kwargs: object) -> None:
-        raise AssertionError(f"{request.node.nodeid} {PROCESS_HINT}")
+        raise AssertionError(f"{item.nodeid} {PROCESS_HINT}")
 
     def refuse_all_but_library_probes(self: subprocess.Popen, command: object, *args: object, **kwargs: object) -> None:
         if _program(command) in LIBRARY_PROBES:
@@ -47,8 +74,13 @@ def _fast_tier_starts_no_process(request: pytest.FixtureRequest, monkeypatch: py
             return
         refuse()
 
-    monkeypatch.setattr(subprocess.Popen, "__init__", refuse_all_but_library_probes)
-    monkeypatch.setattr(zenoh, "open", refuse)
+    subprocess.Popen.__init__ = refuse_all_but_library_probes  # type: ignore[method-assign]
+    zenoh.open = refuse
+    try:
+        yield
+    finally:
+        subprocess.Popen.__init__ = popen  # type: ignore[method-assign]
+        zenoh.open = open_session
 
 
 LIBRARY_PROBES = {"ldconfig", "gcc", "cc", "ld", "objdump", "lscpu"}

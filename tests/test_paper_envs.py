@@ -239,7 +239,7 @@ def test_throw_ball_starts_and_goals() -> None:
 
     env.reset(seed=777)
     starts, goals = [], []
-    for _ in range(1000):
+    for _ in range(200):  # each reset closes the gripper on the ball: 200 are plenty to show the goals' spans
         observation, _ = env.reset()
         assert env.ball_is_held()
         starts.append(observation["achieved_goal"])

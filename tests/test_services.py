@@ -22,6 +22,8 @@ from dcrl.protocol import decode_episode, decode_metrics, decode_test_result, en
 
 from .harness import Monitor, ProcessOwner, Services, children, port_is_bound, quick_config
 
+pytestmark = pytest.mark.process  # every test here runs the services as processes
+
 ALPHA = 0.5
 
 
