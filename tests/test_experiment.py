@@ -262,7 +262,7 @@ def test_an_unfinished_run_with_its_checkpoint_resumes_to_the_grids_budget(tmp_p
     assert decision.action is Action.RESUME and decision.reason == "at 200/400 env steps"
     command = train_command(decision, folder, CONFIG, True, tmp_path / "c.json")
     assert command == [sys.executable, "-m", "dcrl", "train", "--serial", "--resume", str(folder),
-                       "--steps", "400", "--device", "auto", "--precision", "fp32"]  # fmt: skip
+                       "--steps", "400", "--device", "auto", "--precision", "auto"]  # fmt: skip
     # A grid whose budget was raised continues a run that its own config.json says is done.
     longer = dataclasses.replace(CONFIG, schedule=dataclasses.replace(CONFIG.schedule, total_env_steps=800))
     done = write_folder(tmp_path / "done", CONFIG, [100, 200, 300, 400], checkpoint="resume.pt")
@@ -549,7 +549,7 @@ def test_dry_run_says_what_it_would_do_with_each_run_and_writes_nothing(hand_mad
     assert lines[2] == "  resume   FetchReach-v4-her-s1: at 200/400 env steps"
     assert lines[3].split() == [sys.executable, "-m", "dcrl", "train", "--serial", "--resume",
                                 str(out / "FetchReach-v4-her-s1"), "--steps", "400", "--device", "auto",
-                                "--precision", "fp32"]  # fmt: skip
+                                "--precision", "auto"]  # fmt: skip
     assert lines[4] == "  restart  FetchReach-v4-her-s2: a partial run without checkpoint: started again"
     assert lines[5].split()[-3:] == ["--config", str(out / "configs" / "FetchReach-v4-her-s2.json"), "--overwrite"]
     assert lines[6] == "  resume   FetchReach-v4-her-s3: at 100/400 env steps"  # a failed run is retried

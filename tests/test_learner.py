@@ -12,6 +12,7 @@ from dcrl.core.agent import Policy, RunningNormalizer
 from dcrl.core.agent.policy import weight_templates
 from dcrl.core.config import DDPGConfig, ReplayConfig, RunConfig, Strategy
 from dcrl.core.data import Episode
+from dcrl.core.device import Precision
 from dcrl.core.envs import make_reward_function, task_spec
 from dcrl.core.strategy_config import CherConfig
 from dcrl.protocol import InvalidArrayError, decode_policy, encode_policy
@@ -27,7 +28,7 @@ from .harness import single_worker
 torch.set_num_threads(1)
 
 PUSH = task_spec("FetchPush-v4")
-SMALL_NETS = DDPGConfig(hidden_size=64, batch_size=32)
+SMALL_NETS = DDPGConfig(hidden_size=64, batch_size=32, precision=Precision.FP32)  # equations checked to 1e-5
 
 
 @pytest.fixture(scope="module")

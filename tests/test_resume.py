@@ -216,7 +216,9 @@ def test_dcrl_train_resume_continues_the_run_and_refuses_other_settings(tmp_path
     run = tmp_path / "run"
     common = ["--env", "FetchReach-v4", "--eval-episodes", "2", "--eval-every", "300", "--run-dir", str(run)]
     runner = CliRunner()
-    first = runner.invoke(app, ["train", "--serial", "--preset", "single-worker", "--steps", "300", *common])
+    first = runner.invoke(
+        app, ["train", "--serial", "--preset", "single-worker", "--steps", "300", "--precision", "fp32", *common]
+    )
     assert first.exit_code == 0, first.output
     again = runner.invoke(app, ["train", "--serial", "--preset", "single-worker", "--steps", "300", *common])
     assert again.exit_code == 2 and "--resume" in again.output and "--overwrite" in again.output

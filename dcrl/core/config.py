@@ -96,13 +96,14 @@ class DDPGConfig:
     """baselines applies target <- polyak target + (1 - polyak) online once per cycle of 40 updates, the timing
     polyak 0.95 was tuned for; 1 updates after every step."""
     precision: Precision = setting(
-        Precision.FP32,
+        Precision.AUTO,
         "The learner's matmul precision: fp32, bf16, tf32 (CUDA) or auto (bf16 where supported, else fp32).",
         one_of(Precision),
     )
     """Only the hidden layers' products change: each network's output layer, the targets, the losses, the
     weights and Adam's state stay fp32 (dcrl/core/agent/networks.py), so checkpoints are fp32 and a run may change
-    precision when it resumes. `resolved` writes the precision in force into config.json."""
+    precision when it resumes. `resolved` writes the precision in force into config.json. `auto` is the default, since bf16
+    learns as fp32 does at up to twice the updates per second (measured in docs/results.md); `fp32` turns it off."""
 
 
 @dataclass(frozen=True)
