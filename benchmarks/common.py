@@ -1,11 +1,13 @@
-"""What several benchmarks share: the file a benchmark's `--out` names, the episode a publisher sends when only its
-being valid matters, and the newest status counters of a run's services.
+"""What several benchmarks share: the parser of a benchmark on one env and the schedule flags of one that trains, the
+file a benchmark's `--out` names, the episode a publisher sends when only its being valid matters, and the newest
+status counters of a run's services.
 
 The benchmarks are scripts (`python benchmarks/<name>.py`), so this folder is on their path: `from common import ...`.
 """
 
 from __future__ import annotations
 
+import argparse
 import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -18,6 +20,27 @@ from dcrl.protocol import decode_status
 
 if TYPE_CHECKING:
     import zenoh
+
+
+def env_parser(description: str | None, env: str = "FetchPush-v4") -> argparse.ArgumentParser:
+    """A benchmark's command line: its module docstring as the help, laid out as written, and `--env` (`env` unless
+    given), the task it runs on."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default=env)
+    return parser
+
+
+def add_schedule_arguments(parser: argparse.ArgumentParser, steps: int, eval_every: int) -> None:
+    """The schedule of a benchmark that trains, as `dcrl train` names its flags: `--steps` (`steps` unless given),
+    `--eval-every` (`eval_every`) and `--eval-episodes` (20)."""
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--eval-every", type=int, default=eval_every)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+
+
+def schedule_settings(args: argparse.Namespace) -> dict[str, int]:
+    """The schedule section of a run's settings from the flags of `add_schedule_arguments`."""
+    return {"total_env_steps": args.steps, "eval_every_env_steps": args.eval_every, "eval_episodes": args.eval_episodes}
 
 
 def save(out: Path | None, text: str) -> None:

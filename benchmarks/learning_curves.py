@@ -10,11 +10,12 @@ prints one table of test success by env steps and writes `summary.csv` and `curv
 
 from __future__ import annotations
 
-import argparse
 import csv
 import multiprocessing
 import time
 from pathlib import Path
+
+from common import add_schedule_arguments, env_parser, schedule_settings
 
 from dcrl.app.cli.config_flags import build_config
 from dcrl.app.plots.curves import load_curves
@@ -42,14 +43,11 @@ def run_one(config: RunConfig, folder: Path, minutes: float) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="FetchPush-v4")
+    parser = env_parser(__doc__)
     parser.add_argument("--strategies", nargs="+", default=["her", "dcrl"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-    parser.add_argument("--steps", type=int, default=1_000_000)
+    add_schedule_arguments(parser, steps=1_000_000, eval_every=5000)
     parser.add_argument("--minutes", type=float, default=60.0)
-    parser.add_argument("--eval-every", type=int, default=5000)
-    parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--jobs", type=int, default=4)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/learning_curves"))
     args = parser.parse_args()
@@ -63,11 +61,7 @@ def main() -> None:
                     "env_id": args.env,
                     "seed": seed,
                     "curriculum": {"strategy": strategy},
-                    "schedule": {
-                        "total_env_steps": args.steps,
-                        "eval_every_env_steps": args.eval_every,
-                        "eval_episodes": args.eval_episodes,
-                    },
+                    "schedule": schedule_settings(args),
                 },
             )
             runs[(strategy, seed)] = (config, args.out / f"{args.env.replace('/', '_')}-{strategy}-s{seed}")

@@ -10,11 +10,12 @@ the env steps the learner inserts. Ratio = pipeline / raw (aim: at least 0.9).
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing
 import time
 from pathlib import Path
 from typing import Any
+
+from common import env_parser
 
 from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import LocalRun
@@ -98,8 +99,7 @@ def pipeline_rate(config: RunConfig, seconds: float, warmup: float, folder: Path
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="FetchPush-v4")
+    parser = env_parser(__doc__)
     parser.add_argument("--actors", type=int, default=2)
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--warmup", type=float, default=15.0)

@@ -13,10 +13,11 @@ Run it with nothing else on the machine when its minutes are the point.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from pathlib import Path
+
+from common import add_schedule_arguments, env_parser, schedule_settings
 
 from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import run_local
@@ -29,8 +30,7 @@ def first_reaching(rows: list[dict[str, float]], target: float) -> dict[str, flo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="FetchPush-v4")
+    parser = env_parser(__doc__)
     parser.add_argument("--strategy", default="her")
     parser.add_argument("--preset", default=None, help="a preset of dcrl/presets (default: dcrl train's)")
     parser.add_argument("--config", type=Path, default=None, help="a settings file, as dcrl train --config")
@@ -38,9 +38,7 @@ def main() -> None:
     parser.add_argument("--n-actors", type=int, default=None)
     parser.add_argument("--torch-threads", type=int, default=None)
     parser.add_argument("--target", type=float, default=0.9)
-    parser.add_argument("--steps", type=int, default=300_000)
-    parser.add_argument("--eval-every", type=int, default=2000)
-    parser.add_argument("--eval-episodes", type=int, default=20)
+    add_schedule_arguments(parser, steps=300_000, eval_every=2000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/time_to_success"))
     args = parser.parse_args()
@@ -50,12 +48,7 @@ def main() -> None:
         "torch_threads": args.torch_threads,
         "actor": {"n_actors": args.n_actors},
         "curriculum": {"strategy": args.strategy},
-        "schedule": {
-            "total_env_steps": args.steps,
-            "eval_every_env_steps": args.eval_every,
-            "eval_episodes": args.eval_episodes,
-            "stop_at_test_success": args.target,
-        },
+        "schedule": {**schedule_settings(args), "stop_at_test_success": args.target},
     }
     config = build_config(args.config, settings, preset=args.preset, actors_share_machine="serial" not in args.modes)
     name = args.env.replace("/", "_")

@@ -27,6 +27,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from common import add_schedule_arguments, env_parser
+
 from dcrl.core.runs import read_metrics
 
 DEFAULT_MODES = ("serial:1", "serial:2", "distributed:1:1", "distributed:2:1", "distributed:2:2")
@@ -85,12 +87,9 @@ def run_mode(mode: Mode, precision: str, args: argparse.Namespace) -> tuple[floa
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="FetchPush-v4")
+    parser = env_parser(__doc__)
     parser.add_argument("--strategy", default="her")
-    parser.add_argument("--steps", type=int, default=30_000)
-    parser.add_argument("--eval-every", type=int, default=10_000)
-    parser.add_argument("--eval-episodes", type=int, default=20)
+    add_schedule_arguments(parser, steps=30_000, eval_every=10_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--modes", nargs="+", type=parse_mode, default=[parse_mode(m) for m in DEFAULT_MODES])
     parser.add_argument("--precision", nargs="+", default=["fp32"], help="ddpg.precision values, each per mode")

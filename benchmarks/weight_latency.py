@@ -11,13 +11,13 @@ broadcast = the last actor's holding time - the publish time. Reports median, 95
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing
 import queue
 import statistics
 import time
 
 import msgpack
+from common import env_parser
 
 from dcrl.app.cli.config_flags import build_config
 from dcrl.app.launch import free_loopback_port
@@ -50,8 +50,7 @@ def actor_side(config: RunConfig, port: int, index: int, ready: multiprocessing.
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="FetchPush-v4")
+    parser = env_parser(__doc__)
     parser.add_argument("--actors", type=int, default=2)
     parser.add_argument("--broadcasts", type=int, default=50)
     parser.add_argument("--interval", type=float, default=0.2)

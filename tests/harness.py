@@ -68,6 +68,12 @@ def single_worker(**settings: Any) -> RunConfig:
     return RunConfig.from_preset("single-worker", settings)
 
 
+def reproducible_reach(run_dir: Path, **settings: Any) -> RunConfig:
+    """`single_worker` on FetchReach-v4 writing into `run_dir`, exactly reproducible (one torch thread), with
+    `settings` on top."""
+    return single_worker(env_id="FetchReach-v4", run_dir=str(run_dir), torch_threads=1, **settings)
+
+
 def quick_config(seed: int = 3, alpha: float = 0.5, **schedule: Any) -> RunConfig:
     """FetchReach with `QUICK_SCHEDULE` and refits every 2 episodes: a run whose services are under way in seconds;
     `schedule` replaces settings of the schedule."""

@@ -41,7 +41,7 @@ from dcrl.core.runs import RunFolder, read_metrics
 from dcrl.services.curriculum.service import CurriculumService
 from dcrl.services.runtime import LatestSlot, Rejections
 
-from .harness import Monitor, ProcessOwner, Services, single_worker, wait_until
+from .harness import Monitor, ProcessOwner, Services, reproducible_reach, single_worker, wait_until
 
 TABLE = (1.05, 1.55, 0.4, 1.1)
 HEIGHT = 0.4
@@ -385,18 +385,13 @@ def test_a_resumed_run_folder_purges_the_update_windows_after_its_checkpoint(tmp
 
 
 def reach(path: Path, steps: int = 300, eval_every: int = 100) -> RunConfig:
-    return RunConfig.from_preset(
-        "single-worker",
-        {
-            "env_id": "FetchReach-v4",
-            "seed": 2,
-            "run_dir": str(path),
-            "curriculum": {"refit_every_episodes": 2},
-            "ddpg": {"batch_size": 64, "hidden_size": 32},
-            "replay": {"capacity": 5000},
-            "schedule": {"total_env_steps": steps, "eval_every_env_steps": eval_every, "eval_episodes": 2},
-            "torch_threads": 1,
-        },
+    return reproducible_reach(
+        path,
+        seed=2,
+        curriculum={"refit_every_episodes": 2},
+        ddpg={"batch_size": 64, "hidden_size": 32},
+        replay={"capacity": 5000},
+        schedule={"total_env_steps": steps, "eval_every_env_steps": eval_every, "eval_episodes": 2},
     ).resolved()
 
 

@@ -17,30 +17,27 @@ from dcrl.core.checkpoint import load_checkpoint, save_atomically
 from dcrl.core.config import RunConfig
 from dcrl.core.runs import RunFolder
 
+from .harness import reproducible_reach
+
 ARRAYS = ("observation", "achieved_goal", "action", "goal")
 
 
 def tiny(path: Path, capacity_episodes: int = 100, resume_every: int = 15_000) -> RunConfig:
     """FetchReach (50-step episodes), one actor: each round inserts one episode of 50 env steps."""
-    return RunConfig.from_preset(
-        "single-worker",
-        {
-            "env_id": "FetchReach-v4",
-            "seed": 1,
-            "run_dir": str(path),
-            "curriculum": {"strategy": "her"},
-            "actor": {"n_actors": 1},
-            "ddpg": {"batch_size": 32, "hidden_size": 16},
-            "replay": {"capacity": 50 * capacity_episodes},
-            "schedule": {
-                "total_env_steps": 5000,
-                "eval_every_env_steps": 5000,
-                "eval_episodes": 1,
-                "samples_per_insert": 3.2,
-                "min_replay_transitions": 50,
-                "resume_every_env_steps": resume_every,
-            },
-            "torch_threads": 1,
+    return reproducible_reach(
+        path,
+        seed=1,
+        curriculum={"strategy": "her"},
+        actor={"n_actors": 1},
+        ddpg={"batch_size": 32, "hidden_size": 16},
+        replay={"capacity": 50 * capacity_episodes},
+        schedule={
+            "total_env_steps": 5000,
+            "eval_every_env_steps": 5000,
+            "eval_episodes": 1,
+            "samples_per_insert": 3.2,
+            "min_replay_transitions": 50,
+            "resume_every_env_steps": resume_every,
         },
     ).resolved()
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from dcrl.app.experiment.folders import Executor, Outcome, read_progress
+from dcrl.app.experiment.queue import squeue_listing
 from dcrl.app.experiment.state import StateFile, StateRecord, lock_path
 from dcrl.core.runs import lock_holder
 
@@ -87,15 +88,8 @@ def array_of(grid: Path) -> str:
 
 
 def queued(array: str) -> dict[str, tuple[str, str]]:
-    """The array's tasks that squeue lists: id -> (state, reason). This user's jobs, not `--jobs`, which fails on an
-    id Slurm has forgotten."""
-    lines = subprocess.run(
-        ["squeue", "--me", "--noheader", "--array", "--format=%i %T %r"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=True,
-    ).stdout.splitlines()
+    """The array's tasks that squeue lists among this user's jobs: id -> (state, reason)."""
+    lines = squeue_listing("%i %T %r").splitlines()
     tasks = (line.split(maxsplit=2) for line in lines)
     return {task: (state, reason) for task, state, reason in tasks if task.startswith(f"{array}_")}
 

@@ -9,6 +9,7 @@ name (what the replay segments of a resume checkpoint rely on before deleting th
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -69,21 +70,21 @@ def snapshot_from_state(state: dict[str, Any]) -> PolicySnapshot:
 
 def arrays_to_tensors(state: Any) -> Any:
     """A state of nested dicts and lists with every numpy array turned into a tensor: weights-only loadable."""
-    if isinstance(state, np.ndarray):
-        return array_to_tensor(state)
-    if isinstance(state, dict):
-        return {key: arrays_to_tensors(value) for key, value in state.items()}
-    if isinstance(state, list):
-        return [arrays_to_tensors(value) for value in state]
-    return state
+    return _convert_leaves(state, np.ndarray, array_to_tensor)
 
 
 def tensors_to_arrays(state: Any) -> Any:
     """The inverse of `arrays_to_tensors`: every tensor of a loaded state back into a numpy array."""
-    if isinstance(state, torch.Tensor):
-        return tensor_to_array(state)
+    return _convert_leaves(state, torch.Tensor, tensor_to_array)
+
+
+def _convert_leaves(state: Any, leaf_type: type, convert: Callable[[Any], Any]) -> Any:
+    """`state` with its nested dicts and lists rebuilt and `convert` applied to every value of `leaf_type` in them;
+    any other value stays as it is."""
+    if isinstance(state, leaf_type):
+        return convert(state)
     if isinstance(state, dict):
-        return {key: tensors_to_arrays(value) for key, value in state.items()}
+        return {key: _convert_leaves(value, leaf_type, convert) for key, value in state.items()}
     if isinstance(state, list):
-        return [tensors_to_arrays(value) for value in state]
+        return [_convert_leaves(value, leaf_type, convert) for value in state]
     return state

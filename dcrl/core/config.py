@@ -102,8 +102,8 @@ class DDPGConfig:
     )
     """Only the hidden layers' products change: each network's output layer, the targets, the losses, the
     weights and Adam's state stay fp32 (dcrl/core/agent/networks.py), so checkpoints are fp32 and a run may change
-    precision when it resumes. `resolved` writes the precision in force into config.json. `auto` is the default, since bf16
-    learns as fp32 does at up to twice the updates per second (measured in docs/results.md); `fp32` turns it off."""
+    precision when it resumes. `resolved` writes the precision in force into config.json. `auto` is the default,
+    since bf16 learns as fp32 does at up to twice the updates per second (docs/results.md); `fp32` turns it off."""
 
 
 @dataclass(frozen=True)

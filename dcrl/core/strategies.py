@@ -35,6 +35,16 @@ class CurriculumSide(enum.Enum):
     TRAJECTORY_RARITY = "a mixture density of achieved-goal trajectories (MEP)"
 
 
+CURRICULUM_PAYLOADS: dict[CurriculumSide, type | None] = {
+    CurriculumSide.NONE: None,
+    CurriculumSide.DENSITY: DensityGoals,
+    CurriculumSide.RAREST_GOALS: GoalCandidates,
+    CurriculumSide.TASK_MATCHING: MatchedTasks,
+    CurriculumSide.TRAJECTORY_RARITY: TrajectoryDensity,
+}
+"""The type of the payload each curriculum side publishes in its state (None: it publishes none)."""
+
+
 class ReplayHook(enum.Enum):
     """What the learner does to its batches beyond HER."""
 
@@ -49,43 +59,32 @@ class StrategyParts:
     goals: GoalSource
     curriculum: CurriculumSide
     replay: ReplayHook
-    payload: type | None
-    """The type of the curriculum state's payload (None: it publishes none)."""
     needs_critic: bool
     """Whether goals are chosen with the critic's values (the policy message then carries the critic)."""
+
+    @property
+    def payload(self) -> type | None:
+        """The type of the curriculum state's payload, its curriculum side's (None: it publishes none)."""
+        return CURRICULUM_PAYLOADS[self.curriculum]
 
 
 STRATEGY_PARTS: dict[Strategy, StrategyParts] = {
     Strategy.DCRL: StrategyParts(
-        GoalSource.EXPLORATION_GOALS,
-        CurriculumSide.DENSITY,
-        ReplayHook.TRANSITION_AUGMENTATION,
-        DensityGoals,
-        needs_critic=False,
+        GoalSource.EXPLORATION_GOALS, CurriculumSide.DENSITY, ReplayHook.TRANSITION_AUGMENTATION, needs_critic=False
     ),
-    Strategy.HER: StrategyParts(GoalSource.TASK, CurriculumSide.NONE, ReplayHook.NONE, None, needs_critic=False),
-    Strategy.CHER: StrategyParts(
-        GoalSource.TASK, CurriculumSide.NONE, ReplayHook.BATCH_SELECTION, None, needs_critic=False
-    ),
+    Strategy.HER: StrategyParts(GoalSource.TASK, CurriculumSide.NONE, ReplayHook.NONE, needs_critic=False),
+    Strategy.CHER: StrategyParts(GoalSource.TASK, CurriculumSide.NONE, ReplayHook.BATCH_SELECTION, needs_critic=False),
     Strategy.MEP: StrategyParts(
-        GoalSource.TASK,
-        CurriculumSide.TRAJECTORY_RARITY,
-        ReplayHook.EPISODE_PRIORITIES,
-        TrajectoryDensity,
-        needs_critic=False,
+        GoalSource.TASK, CurriculumSide.TRAJECTORY_RARITY, ReplayHook.EPISODE_PRIORITIES, needs_critic=False
     ),
     Strategy.MEGA: StrategyParts(
-        GoalSource.RAREST_REACHABLE, CurriculumSide.RAREST_GOALS, ReplayHook.NONE, GoalCandidates, needs_critic=True
+        GoalSource.RAREST_REACHABLE, CurriculumSide.RAREST_GOALS, ReplayHook.NONE, needs_critic=True
     ),
     Strategy.OMEGA: StrategyParts(
-        GoalSource.RAREST_REACHABLE_OR_TASK,
-        CurriculumSide.RAREST_GOALS,
-        ReplayHook.NONE,
-        GoalCandidates,
-        needs_critic=True,
+        GoalSource.RAREST_REACHABLE_OR_TASK, CurriculumSide.RAREST_GOALS, ReplayHook.NONE, needs_critic=True
     ),
     Strategy.HGG: StrategyParts(
-        GoalSource.MATCHED_TASK, CurriculumSide.TASK_MATCHING, ReplayHook.NONE, MatchedTasks, needs_critic=True
+        GoalSource.MATCHED_TASK, CurriculumSide.TASK_MATCHING, ReplayHook.NONE, needs_critic=True
     ),
 }
 

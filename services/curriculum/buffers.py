@@ -10,6 +10,14 @@ from dcrl.core.checkpoint import arrays_to_tensors
 from dcrl.core.ring_buffer import RingBuffer
 
 
+def extend_finite(ring: RingBuffer, rows: np.ndarray, message: str) -> None:
+    """Write `rows` (n, *row_shape), oldest first, into `ring`; a ValueError saying `message` instead when any of
+    their values is NaN or inf, so that a curriculum's store holds nothing its density models cannot fit."""
+    if not np.isfinite(rows).all():
+        raise ValueError(message)
+    ring.extend(rows)
+
+
 class GoalBuffer:
     """A preallocated float32 ring of goals; once full, each new goal overwrites the oldest one.
 
@@ -34,9 +42,7 @@ class GoalBuffer:
             goals = goals[np.newaxis, :]
         if goals.ndim != 2 or goals.shape[1] != self.goal_dim:
             raise ValueError(f"goals must have shape (n, {self.goal_dim}) or ({self.goal_dim},), got {goals.shape}")
-        if not np.isfinite(goals).all():
-            raise ValueError("goals hold NaN or inf")
-        self._ring.extend(goals)
+        extend_finite(self._ring, goals, "goals hold NaN or inf")
 
     def goals(self) -> np.ndarray:
         """A copy of the stored goals, oldest first: shape (len(self), goal_dim), float32."""

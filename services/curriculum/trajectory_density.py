@@ -24,6 +24,8 @@ from threadpoolctl import threadpool_limits
 from dcrl.core.ring_buffer import RingBuffer
 from dcrl.core.trajectories import GaussianMixtureParameters
 
+from .buffers import extend_finite
+
 # The curriculum's default window of trajectories. MEP refits once per epoch on the whole replay buffer; the paper
 # regime's epoch is 1,600 episodes, so 2,000 recent trajectories cover a little more than one epoch, which is the
 # behaviour a once-per-epoch refit describes. The fit cost grows faster than linearly in the number of
@@ -136,9 +138,7 @@ class TrajectoryBuffer:
         expected = (self.trajectory_length, self.goal_dim)
         if achieved_goal.shape != expected:
             raise ValueError(f"a trajectory must have shape {expected} (T + 1, goal_dim), got {achieved_goal.shape}")
-        if not np.isfinite(achieved_goal).all():
-            raise ValueError("trajectory holds NaN or inf")
-        self._ring.append(achieved_goal)
+        extend_finite(self._ring, achieved_goal[np.newaxis], "trajectory holds NaN or inf")
 
     def trajectories(self) -> np.ndarray:
         """A copy of the stored trajectories, oldest first: (len(self), T + 1, goal_dim) float32."""

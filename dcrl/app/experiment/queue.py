@@ -345,18 +345,25 @@ def _slurm_jobs_open(jobs: Sequence[Any]) -> bool:
     return queued is None or bool(queued)
 
 
+def squeue_listing(fields: str) -> str:
+    """What squeue lists of this user's jobs (pending, requeued, running, completing; an array task as
+    `<array>_<task>`): a line a job, holding the `--format` fields `fields` ("%i" the job id, "%T" its state).
+    All of the user's jobs, not `--jobs`, which fails on an id Slurm has forgotten. OSError or
+    subprocess.SubprocessError when squeue does not answer."""
+    return subprocess.run(
+        ["squeue", "--me", "--noheader", "--array", f"--format={fields}"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+
+
 def _slurm_queued(job_ids: Sequence[str]) -> set[str] | None:
-    """The ids of `job_ids` that squeue lists among this user's jobs (pending, requeued, running, completing; an
-    array task as `<array>_<task>`); None when squeue does not answer. All of the user's jobs, not `--jobs`, which
-    fails on an id Slurm has forgotten."""
+    """The ids of `job_ids` that squeue lists among this user's jobs (`squeue_listing`); None when squeue does not
+    answer."""
     try:
-        listed = subprocess.run(
-            ["squeue", "--me", "--noheader", "--array", "--format=%i"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=True,
-        ).stdout.split()
+        listed = squeue_listing("%i").split()
     except (OSError, subprocess.SubprocessError):
         return None
     return set(listed) & set(job_ids)
