@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Trains the same short serial run with two installs of dcrl side by side and compares their metrics.csv, every
 # column but the wall time: a change that must keep behaviour bit for bit (a refactor) leaves them identical.
-#   bash benchmarks/same_run.sh OLD_DCRL NEW_DCRL [OUT_DIR]      e.g. /tmp/old-venv/bin/dcrl .venv/bin/dcrl
+#   bash benchmarks/same_run.sh OLD_DCRL NEW_DCRL [OUT_DIR [FLAG...]]   e.g. /tmp/old-venv/bin/dcrl .venv/bin/dcrl
+# FLAGs go to both runs' `dcrl train`, e.g. `--precision fp32` where the two installs' defaults differ.
 set -euo pipefail
 old=$1; new=$2; out=${3:-$(mktemp -d)}
 mkdir -p "$out"
 args=(train --serial --env FetchPush-v4 --strategy dcrl --preset single-worker --steps 3000 --eval-every 1000
-      --seed 3 --progress-interval 30)
+      --seed 3 --progress-interval 30 "${@:4}")
 "$old" "${args[@]}" --run-dir "$out/old" > "$out/old.log" 2>&1 &
 "$new" "${args[@]}" --run-dir "$out/new" > "$out/new.log" 2>&1
 wait
