@@ -25,13 +25,15 @@ PROCESS_HINT = (
 
 
 MAX_WORKERS = 4
-"""`-n auto` (pyproject.toml) runs one test process per core, at most this many: each holds torch and MuJoCo, and
-a process test starts services of its own beside it."""
+"""`-n auto` (pyproject.toml) runs one test process per CPU this process may use, at most this many: each holds
+torch and MuJoCo, and a process test starts services of its own beside it."""
 
 
+@pytest.hookimpl(optionalhook=True)
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """Tests of one module run in one worker (`--dist loadscope`), so a module's fixtures are built once."""
-    return max(1, min(MAX_WORKERS, len(os.sched_getaffinity(0))))
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(MAX_WORKERS, cpus))
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -39,6 +41,12 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if "processes" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.process)
+
+
+# --- the fast tier's guard ----------------------------------------------------------------------------------------
+
+_guarded: list[str] = []
+"""The node id of the test being set up, run or torn down when it is outside the `process` tier; empty otherwise."""
 
 
 @pytest.hookimpl(wrapper=True)
@@ -55,32 +63,43 @@ def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
         return (yield)
 
 
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_teardown(item: pytest.Item) -> Iterator[None]:
+    with _fast_tier_starts_no_process(item):
+        return (yield)
+
+
 @contextlib.contextmanager
 def _fast_tier_starts_no_process(item: pytest.Item) -> Iterator[None]:
     """Outside the `process` tier, starting a process or a Zenoh session fails the test, naming the marker."""
     if item.get_closest_marker("process") is not None or item.get_closest_marker("slow") is not None:
         yield
         return
-
-    popen = subprocess.Popen.__init__
-    open_session = zenoh.open
-
-    def refuse(*args: object, **kwargs: object) -> None:
-        raise AssertionError(f"{item.nodeid} {PROCESS_HINT}")
-
-    def refuse_all_but_library_probes(self: subprocess.Popen, command: object, *args: object, **kwargs: object) -> None:
-        if _program(command) in LIBRARY_PROBES:
-            popen(self, command, *args, **kwargs)  # type: ignore[arg-type]
-            return
-        refuse()
-
-    subprocess.Popen.__init__ = refuse_all_but_library_probes  # type: ignore[method-assign]
-    zenoh.open = refuse
+    _guarded.append(item.nodeid)
     try:
         yield
     finally:
-        subprocess.Popen.__init__ = popen  # type: ignore[method-assign]
-        zenoh.open = open_session
+        _guarded.pop()
+
+
+def _install_guard() -> None:
+    """Wrap `subprocess.Popen` and `zenoh.open` once, for the whole session: each refuses while `_guarded` names a
+    test. Installed once rather than per test, so that a test's own monkeypatch of either undoes to the wrapper."""
+    popen = subprocess.Popen.__init__
+    open_session = zenoh.open
+
+    def refuse_all_but_library_probes(self: subprocess.Popen, command: object, *args: object, **kwargs: object) -> None:
+        if _guarded and _program(command) not in LIBRARY_PROBES:
+            raise AssertionError(f"{_guarded[-1]} {PROCESS_HINT}")
+        popen(self, command, *args, **kwargs)  # type: ignore[arg-type]
+
+    def refuse_while_guarded(*args: object, **kwargs: object) -> zenoh.Session:
+        if _guarded:
+            raise AssertionError(f"{_guarded[-1]} {PROCESS_HINT}")
+        return open_session(*args, **kwargs)  # type: ignore[arg-type]
+
+    subprocess.Popen.__init__ = refuse_all_but_library_probes  # type: ignore[method-assign]
+    zenoh.open = refuse_while_guarded
 
 
 LIBRARY_PROBES = {"ldconfig", "gcc", "cc", "ld", "objdump", "lscpu"}
@@ -92,6 +111,9 @@ def _program(command: object) -> str:
     first = command if isinstance(command, str | bytes) else next(iter(command), "")  # type: ignore[call-overload]
     text = first.decode() if isinstance(first, bytes) else str(first)
     return text.split()[0].rsplit("/", 1)[-1] if text.split() else ""
+
+
+_install_guard()
 
 
 @pytest.fixture

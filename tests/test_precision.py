@@ -20,7 +20,7 @@ from .test_learner import random_batch as learner_batch
 torch.set_num_threads(1)
 
 PUSH = task_spec("FetchPush-v4")
-NETS = DDPGConfig(hidden_size=64, batch_size=32)
+NETS = DDPGConfig(hidden_size=64, batch_size=32, precision=Precision.FP32)  # each test names the precision it tests
 CPU_HAS_BF16 = bool(dcrl.core.device.cpu_flags() & {"avx512_bf16", "amx_bf16"})
 needs_bf16 = pytest.mark.skipif(not CPU_HAS_BF16, reason="this CPU has no native bf16 (avx512_bf16 or amx_bf16)")
 
@@ -43,7 +43,18 @@ def test_auto_is_fp32_and_bf16_refused_on_a_cpu_without_them(monkeypatch):
     with pytest.raises(ConfigError, match=r"ddpg.precision = bf16, but this CPU has neither avx512_bf16 nor amx_bf16"):
         resolve_precision(Precision.BF16, "cpu")
     with pytest.raises(ConfigError, match="allowed here: fp32 or auto"):
-        RunConfig(ddpg=DDPGConfig(precision=Precision.BF16)).resolved()
+        RunConfig(ddpg=DDPGConfig(precision=Precision.BF16)).check_device()
+
+
+def test_a_bf16_config_is_read_on_a_host_without_bf16_and_refused_only_for_its_learner(monkeypatch):
+    # The learner's config.json, as the curriculum or an actor on another host reads it: nothing there computes in
+    # the learner's precision, so only a learner (check_device, at its start) refuses it.
+    monkeypatch.setattr(dcrl.core.device, "cpu_flags", lambda: {"avx2", "avx512f"})
+    learners = RunConfig(ddpg=DDPGConfig(precision=Precision.BF16), device="cpu").to_dict()
+    elsewhere = RunConfig.from_dict(learners).resolved()
+    assert elsewhere.ddpg.precision is Precision.BF16
+    with pytest.raises(ConfigError, match="ddpg.precision = bf16, but this CPU has neither"):
+        elsewhere.check_device()
 
 
 def test_tf32_is_refused_off_cuda_and_names_are_parsed():

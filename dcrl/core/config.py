@@ -302,16 +302,22 @@ class RunConfig:
             cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
             threads = max(1, cores - self.actor.n_actors) if actors_share_machine else cores
         device = resolve_device(self.device)
+        # `auto` becomes what it stands for here; a precision already chosen stays as it is, checked only where the
+        # learner runs (`check_device`): an actor or a curriculum on another host reads the learner's config.json.
+        precision = self.ddpg.precision
+        if precision is Precision.AUTO:
+            precision = resolve_precision(precision, device)
         return dataclasses.replace(
             self,
-            ddpg=dataclasses.replace(self.ddpg, precision=resolve_precision(self.ddpg.precision, device)),
+            ddpg=dataclasses.replace(self.ddpg, precision=precision),
             curriculum=dataclasses.replace(self.curriculum, alpha=self.alpha),
             torch_threads=threads,
             device=device,
         )
 
     def check_device(self) -> None:
-        """Refuse a CUDA device that this machine lacks; only where the learner runs (actors never need one)."""
+        """Refuse a CUDA device, or a precision of the learner's, that this machine lacks; only where the learner
+        runs (actors and the curriculum never compute in it)."""
         device = resolve_device(self.device)
         if device.startswith("cuda"):
             import torch
@@ -321,6 +327,7 @@ class RunConfig:
             if index >= count:
                 have = f"GPUs cuda:0 to cuda:{count - 1}" if count else "no GPU that torch can use"
                 raise ConfigError(f"device = {self.device!r}; this machine has {have}; allowed: auto, cpu")
+        resolve_precision(self.ddpg.precision, device)
 
     def validate(self) -> None:
         """Refuse any value its declaration does not admit, then what the task rules out."""
