@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import subprocess
 from collections.abc import Iterator
 
 import pytest
 import zenoh
+
+from dcrl.core.device import usable_cpus
 
 from .harness import ProcessOwner
 
@@ -32,7 +33,7 @@ torch and MuJoCo, and a process test starts services of its own beside it."""
 @pytest.hookimpl(optionalhook=True)
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """Tests of one module run in one worker (`--dist loadscope`), so a module's fixtures are built once."""
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cpus = usable_cpus()
     return max(1, min(MAX_WORKERS, cpus))
 
 

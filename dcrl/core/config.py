@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dcrl.core.device import DEVICE_PATTERN, Precision, resolve_device, resolve_precision
+from dcrl.core.device import DEVICE_PATTERN, Precision, resolve_device, resolve_precision, usable_cpus
 from dcrl.core.envs.tasks import TaskSpec, task_spec
 from dcrl.core.errors import ConfigError
 from dcrl.core.presets import DEFAULT_PRESET, merge_settings, preset_names, preset_settings
@@ -299,7 +298,7 @@ class RunConfig:
         self.validate()
         threads = self.torch_threads
         if threads is None:
-            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+            cores = usable_cpus()
             threads = max(1, cores - self.actor.n_actors) if actors_share_machine else cores
         device = resolve_device(self.device)
         # `auto` becomes what it stands for here; a precision already chosen stays as it is, checked only where the

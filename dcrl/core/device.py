@@ -8,6 +8,7 @@ without it.
 from __future__ import annotations
 
 import enum
+import os
 import re
 from pathlib import Path
 
@@ -24,6 +25,11 @@ class Precision(enum.StrEnum):
     BF16 = "bf16"  # autocast to bfloat16: CPUs with avx512_bf16 or AMX, GPUs of compute capability 8 and up
     TF32 = "tf32"  # CUDA only: fp32 matmuls on TensorFloat-32 tensor cores
     AUTO = "auto"  # bf16 where the learner's device supports it, else fp32
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one, else every CPU)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def resolve_device(device: str) -> str:

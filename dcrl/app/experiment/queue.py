@@ -26,6 +26,7 @@ from dcrl.app.experiment.folders import Action, Decision, Executor, Outcome, dec
 from dcrl.app.experiment.grid import Grid, GridRun
 from dcrl.app.experiment.state import StateFile, holder_text, lock_path, run_holder
 from dcrl.app.experiment.status import RunState, counted_runs, failure_reason, status_of
+from dcrl.core.device import usable_cpus
 from dcrl.core.errors import ConfigError
 from dcrl.core.files import lock_holder
 from dcrl.core.signals import handling_stop_signals
@@ -66,7 +67,7 @@ def plan(grid: Grid, runs: Sequence[GridRun]) -> list[tuple[GridRun, Decision | 
 
 def threads_per_run(grid: Grid, parallel: int) -> int:
     """torch threads of each of `parallel` runs sharing this machine's cores (a run's actors take theirs first)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cores = usable_cpus()
     actors = 0 if grid.serial else max(run.config.actor.n_actors for run in grid.runs)
     return max(1, cores // parallel - actors)
 
