@@ -12,6 +12,7 @@ from scipy.stats import rankdata
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import BayesianGaussianMixture
 
+from dcrl.core.data import TrajectoryDensity
 from dcrl.core.trajectories import GaussianMixtureParameters, trajectory_features
 from dcrl.services.curriculum.trajectory_density import TrajectoryBuffer, fit_trajectory_mixture, mixture_parameters
 from dcrl.services.learner.priorities import EpisodePriorities, mixture_log_density, rank_priorities
@@ -139,6 +140,34 @@ def test_mixture_log_density_equals_sklearn_on_fetch_sized_trajectories():
     params = mixture_parameters(model)
     assert params.precisions_cholesky.shape == (3, 153, 153) and params.precisions_cholesky.dtype == np.float64
     np.testing.assert_allclose(mixture_log_density(params, features), model.score_samples(features), rtol=1e-6)
+
+
+def test_the_float32_mixture_on_the_wire_ranks_replay_episodes_as_sklearn_does():
+    """The curriculum sends its fit rounded to float32 (TrajectoryDensity); the learner's priorities from it are the
+    authors' priorities from sklearn's own float64 score, on Fetch-sized trajectories where most blocks never moved."""
+    rng = np.random.default_rng(2)
+    paths = synthetic_trajectories(400, rows=51, rng=rng)
+    still = rng.random(400) < 0.7
+    paths[still] = np.repeat(paths[still, :1], 51, axis=1)  # the block stays where it started
+    features = trajectory_features(paths)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        model = BayesianGaussianMixture(
+            n_components=3,
+            covariance_type="full",
+            weight_concentration_prior_type="dirichlet_distribution",
+            random_state=0,
+        ).fit(features.astype(np.float64))
+    params = mixture_parameters(model)
+    names = ("weights", "log_offsets", "means", "precisions_cholesky")
+    wire = TrajectoryDensity(*(getattr(params, name).astype(np.float32) for name in names))
+    priorities = EpisodePriorities(len(features))
+    assert priorities.set_model(wire)
+    priorities.score(np.arange(len(features)), features)
+
+    expected = model.score_samples(features.astype(np.float64))
+    np.testing.assert_allclose(priorities.log_density(len(features)), expected, atol=1e-2)
+    np.testing.assert_allclose(priorities.probabilities(len(features)), reference_priorities(expected, 1.0))
 
 
 def test_mixture_parameters_refuse_inconsistent_shapes_and_a_lower_factor():

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from dcrl.core.data import Episode
 from dcrl.core.envs import TaskSpec, make_reward_function, task_spec
+from dcrl.core.strategy_config import CherConfig
 from dcrl.services.learner import (
     EpisodeReplayBuffer,
     concatenate,
@@ -24,6 +25,8 @@ from dcrl.services.learner import (
     sample_her_batch,
     sample_training_chunk,
 )
+from dcrl.services.learner.cher import CherParameters
+from dcrl.services.learner.sampling import sample_selected_chunk
 
 torch.set_num_threads(1)
 
@@ -256,6 +259,48 @@ def test_augmentation_needs_goals(reward_fn):
     buffer = filled_buffer(PUSH, capacity_episodes=1, episodes=1)
     with pytest.raises(ValueError, match="non-empty"):
         sample_augmented_batch(buffer, np.zeros((0, 3), np.float32), 8, reward_fn, np.random.default_rng(0))
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordedSelection(CherParameters):
+    """CHER's selection at its official sizes, recording what each call was given and what it kept."""
+
+    calls: list = dataclasses.field(default_factory=list, compare=False)
+
+    def select(self, goals, achieved_goals, batch_number, rng):
+        kept = super().select(goals, achieved_goals, batch_number, rng)
+        self.calls.append((goals.copy(), achieved_goals.copy(), batch_number, kept.copy()))
+        return kept
+
+
+def test_cher_trains_on_the_kept_candidates_with_their_own_state_s_achieved_goal(reward_fn):
+    """The wiring around CHER's selection: the proximity term sees each candidate's achieved goal at its own step t
+    (not t + 1), lambda counts batches from first_batch_number, and each kept pick becomes exactly that candidate's
+    transition, rewarded from achieved_goal[t + 1] against its relabeled goal."""
+    steps = PUSH.max_episode_steps
+    buffer = filled_buffer(PUSH, capacity_episodes=6, episodes=6)
+    official = CherParameters.from_config(CherConfig())
+    selection = RecordedSelection(*dataclasses.astuple(official))
+    batches, batch_size = 3, 2 * official.picks_per_group
+    batch = sample_selected_chunk(buffer, batches, batch_size, 1.0, selection, 41, reward_fn, np.random.default_rng(0))
+
+    assert [call[2] for call in selection.calls] == [41, 42, 43]
+    episode_id, step = check_transitions_are_whole(batch, steps)
+    kept_goals, kept_achieved = [], []
+    for goals, achieved, _, kept in selection.calls:
+        for group in range(goals.shape[0]):
+            kept_goals.append(goals[group, kept[group]])
+            kept_achieved.append(achieved[group, kept[group]])
+    kept_goals, kept_achieved = np.concatenate(kept_goals), np.concatenate(kept_achieved)
+    assert len(batch.goal) == batches * batch_size
+    np.testing.assert_array_equal(batch.goal, kept_goals)  # the picks, in order, and nothing else
+    np.testing.assert_array_equal(kept_achieved[:, 0], episode_id)  # the candidate's own episode ...
+    np.testing.assert_array_equal(kept_achieved[:, 1], step)  # ... at its own step t
+    for goals, achieved, _, _ in selection.calls:  # every candidate, kept or not: ag_t against a goal from t + 1 on
+        np.testing.assert_array_equal(achieved[..., 0], goals[..., 0])
+        assert (goals[..., 1] > achieved[..., 1]).all()
+    future_step = batch.goal[:, 1]  # every goal is relabeled (p = 1): achieved_goal[t'] with t' > t
+    np.testing.assert_array_equal(batch.reward, np.where(future_step == step + 1, 0.0, -1.0))
 
 
 def test_sampling_an_empty_buffer_says_what_to_do(reward_fn):
