@@ -31,6 +31,18 @@ def reference_priorities(log_density: np.ndarray, temperature: float) -> np.ndar
     return p / p.sum()
 
 
+def authors_mixture(features: np.ndarray, random_state: int) -> BayesianGaussianMixture:
+    """The authors' model, fitted by scikit-learn itself in float64 (unconverged fits of 153 dimensions are fine)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return BayesianGaussianMixture(
+            n_components=3,
+            covariance_type="full",
+            weight_concentration_prior_type="dirichlet_distribution",
+            random_state=random_state,
+        ).fit(np.asarray(features, dtype=np.float64))
+
+
 def unit_mixture(dim: int) -> GaussianMixtureParameters:
     """One standard normal component in `dim` dimensions: the density falls with the distance from 0."""
     return GaussianMixtureParameters(
@@ -106,9 +118,7 @@ def test_mixture_log_density_equals_sklearn_score_samples():
     rng = np.random.default_rng(0)
     features = trajectory_features(synthetic_trajectories(240, rows=6, rng=rng)).astype(np.float64)
     params = fit_trajectory_mixture(features, seed=3)
-    model = BayesianGaussianMixture(
-        n_components=3, covariance_type="full", weight_concentration_prior_type="dirichlet_distribution", random_state=3
-    ).fit(features)
+    model = authors_mixture(features, random_state=3)
     # Training trajectories, new ones, and far-off ones (very low density).
     query = np.concatenate(
         [
@@ -129,14 +139,7 @@ def test_mixture_log_density_equals_sklearn_on_fetch_sized_trajectories():
     rng = np.random.default_rng(1)
     features = trajectory_features(synthetic_trajectories(200, rows=51, rng=rng))
     assert features.shape == (200, 153)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        model = BayesianGaussianMixture(
-            n_components=3,
-            covariance_type="full",
-            weight_concentration_prior_type="dirichlet_distribution",
-            random_state=0,
-        ).fit(features.astype(np.float64))
+    model = authors_mixture(features, random_state=0)
     params = mixture_parameters(model)
     assert params.precisions_cholesky.shape == (3, 153, 153) and params.precisions_cholesky.dtype == np.float64
     np.testing.assert_allclose(mixture_log_density(params, features), model.score_samples(features), rtol=1e-6)
@@ -150,14 +153,7 @@ def test_the_float32_mixture_on_the_wire_ranks_replay_episodes_as_sklearn_does()
     still = rng.random(400) < 0.7
     paths[still] = np.repeat(paths[still, :1], 51, axis=1)  # the block stays where it started
     features = trajectory_features(paths)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        model = BayesianGaussianMixture(
-            n_components=3,
-            covariance_type="full",
-            weight_concentration_prior_type="dirichlet_distribution",
-            random_state=0,
-        ).fit(features.astype(np.float64))
+    model = authors_mixture(features, random_state=0)
     params = mixture_parameters(model)
     names = ("weights", "log_offsets", "means", "precisions_cholesky")
     wire = TrajectoryDensity(*(getattr(params, name).astype(np.float32) for name in names))
