@@ -9,10 +9,12 @@ its test success first reached each level; then each claim with its verdict:
   in as many env steps as DCRL took to 0.5);
 - claim 3, "over 3x speedup in exploration efficiency" against HGG and OMEGA: at each level that DCRL reached, the
   baseline's env steps to it over DCRL's. A baseline that has not reached a level gives a lower bound (its env steps
-  so far over DCRL's), which decides the claim only once it is 3 or more;
+  so far over DCRL's), which decides the claim only once it is 3 or more; a baseline that spent its env-step budget
+  with a level still unreached under 3x cannot decide it, and says how many env steps would;
 - claims 1 and 4 need all five tasks; their rows say which runs exist.
 
-A verdict is "reproduced", "not reproduced" or "not yet" (a run missing or too short to decide).
+A verdict is "reproduced", "not reproduced", "not yet" (a run missing or too short to decide) or, for claim 3,
+"undecided within the budget" (every run that could decide it has ended).
 
     python benchmarks/paper_claims.py benchmarks/results/paper_hard benchmarks/results/paper_scale_obstacle
     python benchmarks/paper_claims.py runs/paper-hard --out benchmarks/results/paper_hard/claims.txt
@@ -36,6 +38,7 @@ LEVELS = (0.1, 0.3, 0.5, 0.9)
 SOLVED = 0.5  # a test at this success or above: the task is solved (claim 2)
 FAILED = 0.1  # no test above this: the strategy fails (claim 2)
 SPEEDUP = 3.0  # claim 3
+UNDECIDED = "undecided within the budget"
 SMOOTHING = 3  # tests in a row whose mean claim 3's second reading takes
 PAPER_REFIT = 1600  # episodes: the paper selects exploration goals once per epoch
 PNP_OBSTACLE = "dcrl/FetchPnPObstacle-v0"
@@ -54,10 +57,16 @@ class RecordedRun:
     precision: str
     refit_every_episodes: int
     points: tuple[tuple[int, float], ...]  # (env steps, test success), one per test
+    budget: int | None = None  # the run's total_env_steps; None: not known, so never taken as spent
 
     @property
     def env_steps(self) -> int:
         return self.points[-1][0] if self.points else 0
+
+    @property
+    def spent(self) -> bool:
+        """Whether the run used up its env-step budget: it will not test again."""
+        return self.budget is not None and self.env_steps >= self.budget
 
     @property
     def best(self) -> float:
@@ -105,6 +114,7 @@ def read_run(folder: Path) -> RecordedRun:
         precision=precision,
         refit_every_episodes=config.curriculum.refit_every_episodes,
         points=tuple((int(row["env_steps"]), row["test_success"]) for row in read_metrics(folder)),
+        budget=config.schedule.total_env_steps,
     )
 
 
@@ -203,9 +213,20 @@ def claim_3(runs: list[RecordedRun], task: str) -> list[str]:
             f"  {strategy} ({run.env_steps:,d} env steps, best {run.best:.2f}): " + ", ".join(cells(ratios, bounds))
         )
         lines.append(f"    the same on means of {SMOOTHING} tests in a row: {smoothed}")
+        open_levels = [level for level, bound in bounds.items() if bound < SPEEDUP]
         if any(ratio < SPEEDUP for ratio in ratios.values()):
             verdicts.append("not reproduced")
-        elif not (ratios or bounds) or any(bound < SPEEDUP for bound in bounds.values()):
+        elif not (ratios or bounds):
+            verdicts.append("not yet")
+        elif open_levels and run.spent:  # it will never test again: the bound stays under 3x
+            needed = SPEEDUP * max(dcrl.first_reaching(level) or 0 for level in open_levels)
+            unreached = ", ".join(f"{level}" for level in open_levels)
+            lines.append(
+                f"    its budget is spent at {run.env_steps:,d} env steps without {unreached}: deciding needs a run of "
+                f"{needed:,.0f}"
+            )
+            verdicts.append(UNDECIDED)
+        elif open_levels:
             verdicts.append("not yet")  # a level still open may yet come in under 3x
         else:
             verdicts.append("reproduced")
@@ -247,9 +268,13 @@ def claim_1_and_4(runs: list[RecordedRun]) -> list[str]:
 
 
 def combine(verdicts: list[str]) -> str:
-    if "not reproduced" in verdicts:
-        return "not reproduced"
-    return "reproduced" if verdicts and all(v == "reproduced" for v in verdicts) else "not yet"
+    """One claim's verdict from its runs': a run against it decides it; else a run that can still decide it waits."""
+    if not verdicts:
+        return "not yet"
+    for verdict in ("not reproduced", "not yet", UNDECIDED):
+        if verdict in verdicts:
+            return verdict
+    return "reproduced"
 
 
 def main() -> None:

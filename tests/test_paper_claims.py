@@ -4,6 +4,7 @@ to check by hand."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -87,6 +88,20 @@ def test_claim_3_takes_a_level_a_baseline_has_not_reached_as_a_lower_bound_that_
     assert verdict(lines) == "not yet"
     far = run(PUSH, "hgg", {1200: 0.0})  # 1200 without 0.1: over 6x at 0.1, over 3x at 0.5
     assert verdict(claims.claim_3([DCRL_PUSH, far, omega], PUSH)) == "reproduced"
+
+
+def test_claim_3_is_undecided_when_a_baseline_spent_its_budget_with_a_level_open_under_3x():
+    # DCRL: 0.1 at 200, 0.3 at 300, 0.5 at 400. HGG at 3x on each; OMEGA's budget of 1000 ends without 0.3 or 0.5.
+    hgg = run(PUSH, "hgg", {300: 0.0, 600: 0.1, 900: 0.3, 1200: 0.5})
+    spent = dataclasses.replace(run(PUSH, "omega", {600: 0.1, 1000: 0.2}), budget=1000)
+    lines = claims.claim_3([DCRL_PUSH, hgg, spent], PUSH)
+    assert "0.1: 3.00x, 0.3: >3.33x, 0.5: >2.50x" in lines[3]
+    assert lines[5] == "    its budget is spent at 1,000 env steps without 0.5: deciding needs a run of 1,200"
+    assert verdict(lines) == "undecided within the budget"
+    going = dataclasses.replace(spent, budget=2000)  # the same curve with env steps still to run
+    assert verdict(claims.claim_3([DCRL_PUSH, hgg, going], PUSH)) == "not yet"
+    quicker = run(PUSH, "hgg", {400: 0.1})  # 2x at 0.1: against the claim, whatever OMEGA's budget
+    assert verdict(claims.claim_3([DCRL_PUSH, quicker, spent], PUSH)) == "not reproduced"
 
 
 def test_claim_3_waits_while_a_level_is_open_under_3x_even_if_the_others_are_decided():
