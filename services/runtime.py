@@ -437,13 +437,6 @@ def watch_parent(request_stop: Callable[[str], None], stopped: threading.Event) 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def configure_logging(level: str) -> None:
-    logging.basicConfig(
-        level=getattr(logging, level.upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
-    )
-
-
 def install_signal_handlers(stop: Callable[[str], None]) -> None:
     """SIGINT and SIGTERM ask for a clean stop instead of killing the process mid-write; a service's handlers last
     as long as its process, so nothing is restored."""

@@ -15,9 +15,10 @@ import pytest
 from typer.testing import CliRunner
 
 import dcrl
-from dcrl.app.api import LOG_FORMAT, TrainResult, checked_resume_config, record_logs
+from dcrl.app.api import TrainResult, checked_resume_config
 from dcrl.app.cli import app
 from dcrl.core.config import CurriculumConfig
+from dcrl.core.logs import LOG_FORMAT, record_logs
 
 from .harness import ProcessOwner
 
@@ -209,7 +210,7 @@ def test_record_logs_takes_info_into_its_file_for_the_block_only(tmp_path):
 def test_record_logs_keeps_warnings_on_stderr_where_nothing_else_handles_them(tmp_path):
     script = (
         "import logging, pathlib, sys\n"
-        "from dcrl.app.api import record_logs\n"
+        "from dcrl.core.logs import record_logs\n"
         f"with record_logs(pathlib.Path({str(tmp_path / 'x.log')!r})):\n"
         "    logging.getLogger('dcrl.x').info('to the file only')\n"
         "    logging.getLogger('dcrl.x').warning('to both')\n"

@@ -21,12 +21,12 @@ import logging
 import math
 import os
 import sys
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from dcrl.core.errors import ConfigError
+from dcrl.core.logs import SERIAL_LOG, record_logs
 from dcrl.core.resume import RESUME_MAY_DIFFER as RESUME_MAY_DIFFER  # the rule `train(resume=True)` applies
 from dcrl.core.resume import Intent, Mode, checked_resume_config, plan_run
 from dcrl.core.signals import StopRequest, handling_stop_signals
@@ -38,12 +38,6 @@ if TYPE_CHECKING:
     from dcrl.core.metrics import EpochMetrics
 
 log = logging.getLogger("dcrl.app.api")
-
-LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s"
-"""The services' own format (`dcrl.services.runtime.configure_logging`): logs/ reads alike in both modes."""
-
-SERIAL_LOG = "serial.log"
-LAUNCHER_LOG = "launcher.log"
 
 
 @dataclass(frozen=True)
@@ -113,36 +107,6 @@ def train(
     if serial:
         return _train_serial(config, config.run_dir, resume, overwrite, out, progress_interval)
     return _train_distributed(config, config.run_dir, resume, overwrite, out, progress_interval)
-
-
-@contextlib.contextmanager
-def record_logs(file: Path, level: int = logging.INFO) -> Iterator[None]:
-    """While the block runs, every `dcrl.*` logger's records at `level` and above are appended to `file`.
-
-    The `dcrl` logger is let down to `level` for the block (then set back), or its INFO records would never be made.
-    Where nothing handles dcrl's records otherwise (a command line, no logging configured), its warnings also go
-    to stderr, as Python's last-resort handler sent them before this file handler took its place.
-    """
-    file.parent.mkdir(parents=True, exist_ok=True)
-    logger = logging.getLogger("dcrl")
-    handlers: list[logging.Handler] = [logging.FileHandler(file, encoding="utf-8")]
-    handlers[0].setLevel(level)
-    handlers[0].setFormatter(logging.Formatter(LOG_FORMAT))
-    if not logger.hasHandlers():
-        handlers.append(logging.StreamHandler(sys.stderr))
-        handlers[1].setLevel(logging.WARNING)
-    previous_level = logger.level
-    if logger.getEffectiveLevel() > level:
-        logger.setLevel(level)
-    for handler in handlers:
-        logger.addHandler(handler)
-    try:
-        yield
-    finally:
-        for handler in handlers:
-            logger.removeHandler(handler)
-            handler.close()
-        logger.setLevel(previous_level)
 
 
 def _echo(out: TextIO | None, text: str, error: bool = False) -> None:

@@ -33,6 +33,7 @@ from dcrl.app.progress import (
 )
 from dcrl.app.run_view import lost_episodes, newest, per_second, present, rejected, restarts, stalled_seconds
 from dcrl.core.config import RunConfig
+from dcrl.core.logs import LAUNCHER_LOG, record_logs
 from dcrl.core.resume import Intent, Mode, plan_run
 from dcrl.core.runs import default_run_dir, holding_run_folder
 from dcrl.core.signals import StopRequest, handling_stop_signals
@@ -234,8 +235,6 @@ def run_local(
     progress table and the launcher's messages go to `out` (stdout when None); logs/ gets each service's output and
     its log at INFO (curriculum.log, learner.log, actors.log) and the launcher's own (launcher.log).
     """
-    from dcrl.app.api import LAUNCHER_LOG, record_logs
-
     path = path or config.run_dir or default_run_dir(config)
     # One writer per run folder; the services get the lock's descriptor, so it lasts as long as the last of them.
     with holding_run_folder(path) as folder_lock:

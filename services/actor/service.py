@@ -26,6 +26,7 @@ from dcrl.core.agent.rollout import ExplorationNoise, run_episode
 from dcrl.core.config import RunConfig
 from dcrl.core.data import CurriculumState, PolicySnapshot
 from dcrl.core.envs import make_env
+from dcrl.core.logs import configure_logging
 from dcrl.core.signals import install_stop_handlers
 from dcrl.core.strategies import strategy_parts
 from dcrl.protocol import (
@@ -43,7 +44,6 @@ from dcrl.services.runtime import (
     PARENT_PID_VARIABLE,
     Recall,
     ServiceRuntime,
-    configure_logging,
     install_signal_handlers,
 )
 from dcrl.services.supervisor import ChildProcess, RestartPolicy, SpawnedProcess, Starter, Supervisor

@@ -75,7 +75,7 @@ def session_config(
 
 def service_setup(service: ServiceOptions, given: GivenSettings, resume_dir: Path | None = None):
     """The config, keys and session of a service; with `resume_dir`, the config is that run's own (or --config's)."""
-    from dcrl.services.runtime import configure_logging
+    from dcrl.core.logs import configure_logging
 
     config_file = service.config_file
     if resume_dir is not None:
@@ -235,8 +235,9 @@ def router(
     """A Zenoh router in this Python process, for hosts without the zenohd binary: services connect to it."""
     import threading
 
+    from dcrl.core.logs import configure_logging
     from dcrl.protocol.session import build_zenoh_config, open_session
-    from dcrl.services.runtime import configure_logging, install_signal_handlers, watch_parent
+    from dcrl.services.runtime import install_signal_handlers, watch_parent
 
     configure_logging(log_level)
     try:
@@ -284,7 +285,7 @@ def status_command(
     service is missing or the run stalls (--once; else the last view's, on Ctrl-C), 2 for a bad option or network.
     """
     from dcrl.app.monitor import watch_run
-    from dcrl.services.runtime import configure_logging
+    from dcrl.core.logs import configure_logging
 
     keys, session = network_setup(run, mode, connect, listen, zenoh_config, port)
     configure_logging(log_level)
