@@ -9,8 +9,9 @@ its test success first reached each level; then each claim with its verdict:
   in as many env steps as DCRL took to 0.5);
 - claim 3, "over 3x speedup in exploration efficiency" against HGG and OMEGA: at each level that DCRL reached, the
   baseline's env steps to it over DCRL's. A baseline that has not reached a level gives a lower bound (its env steps
-  so far over DCRL's), which decides the claim only once it is 3 or more; a baseline that spent its env-step budget
-  with a level still unreached under 3x cannot decide it, and says how many env steps would;
+  so far over DCRL's), which decides the claim only once it is 3 or more; a baseline whose run ended (its folder's
+  env-step budget or stop_at_test_success) with a level unreached under 3x cannot decide it, and says how many env
+  steps would;
 - claims 1 and 4 need all five tasks; their rows say which runs exist.
 
 A verdict is "reproduced", "not reproduced", "not yet" (a run missing or too short to decide) or, for claim 3,
@@ -31,6 +32,7 @@ from pathlib import Path
 
 from common import save
 
+from dcrl.app.experiment.folders import is_finished, read_progress
 from dcrl.core.config import RunConfig
 from dcrl.core.runs import load_run_config, read_metrics
 
@@ -57,16 +59,11 @@ class RecordedRun:
     precision: str
     refit_every_episodes: int
     points: tuple[tuple[int, float], ...]  # (env steps, test success), one per test
-    budget: int | None = None  # the run's total_env_steps; None: not known, so never taken as spent
+    ended: bool = False  # at its folder's budget or stop_at_test_success: it will not test again
 
     @property
     def env_steps(self) -> int:
         return self.points[-1][0] if self.points else 0
-
-    @property
-    def spent(self) -> bool:
-        """Whether the run used up its env-step budget: it will not test again."""
-        return self.budget is not None and self.env_steps >= self.budget
 
     @property
     def best(self) -> float:
@@ -114,7 +111,7 @@ def read_run(folder: Path) -> RecordedRun:
         precision=precision,
         refit_every_episodes=config.curriculum.refit_every_episodes,
         points=tuple((int(row["env_steps"]), row["test_success"]) for row in read_metrics(folder)),
-        budget=config.schedule.total_env_steps,
+        ended=is_finished(read_progress(folder), config),
     )
 
 
@@ -218,12 +215,12 @@ def claim_3(runs: list[RecordedRun], task: str) -> list[str]:
             verdicts.append("not reproduced")
         elif not (ratios or bounds):
             verdicts.append("not yet")
-        elif open_levels and run.spent:  # it will never test again: the bound stays under 3x
-            needed = SPEEDUP * max(dcrl.first_reaching(level) or 0 for level in open_levels)
+        elif open_levels and run.ended:  # it will never test again: the bound stays under 3x
+            needed = SPEEDUP * max(dcrl.first_reaching(level) or 0 for level in open_levels)  # all reached by DCRL
             unreached = ", ".join(f"{level}" for level in open_levels)
             lines.append(
-                f"    its budget is spent at {run.env_steps:,d} env steps without {unreached}: deciding needs a run of "
-                f"{needed:,.0f}"
+                f"    its run ended at {run.env_steps:,d} env steps without {unreached}: deciding needs a run of "
+                f"{needed:,.0f} env steps"
             )
             verdicts.append(UNDECIDED)
         elif open_levels:

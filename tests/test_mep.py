@@ -147,7 +147,8 @@ def test_mixture_log_density_equals_sklearn_on_fetch_sized_trajectories():
 
 def test_the_float32_mixture_on_the_wire_ranks_replay_episodes_as_sklearn_does():
     """The curriculum sends its fit rounded to float32 (TrajectoryDensity); the learner's priorities from it are the
-    authors' priorities from sklearn's own float64 score, on Fetch-sized trajectories where most blocks never moved."""
+    authors' priorities from sklearn's own float64 score, up to near-ties, on Fetch-sized trajectories where most
+    blocks never moved."""
     rng = np.random.default_rng(2)
     paths = synthetic_trajectories(400, rows=51, rng=rng)
     still = rng.random(400) < 0.7
@@ -162,8 +163,12 @@ def test_the_float32_mixture_on_the_wire_ranks_replay_episodes_as_sklearn_does()
     priorities.score(np.arange(len(features)), features)
 
     expected = model.score_samples(features.astype(np.float64))
-    np.testing.assert_allclose(priorities.log_density(len(features)), expected, atol=1e-2)
-    np.testing.assert_allclose(priorities.probabilities(len(features)), reference_priorities(expected, 1.0))
+    log_density = priorities.log_density(len(features))
+    np.testing.assert_allclose(log_density, expected, atol=1e-2)
+    # Rounding may swap near-ties (docs/strategies.md, MEP: 4% of ranks move by at most 3 on 20,000 episodes).
+    moved = np.abs(rankdata(-log_density, "dense") - rankdata(-expected, "dense"))
+    assert moved.max() <= 3 and np.mean(moved > 0) <= 0.05
+    np.testing.assert_allclose(priorities.probabilities(len(features)), reference_priorities(expected, 1.0), atol=1e-4)
 
 
 def test_mixture_parameters_refuse_inconsistent_shapes_and_a_lower_factor():

@@ -90,18 +90,18 @@ def test_claim_3_takes_a_level_a_baseline_has_not_reached_as_a_lower_bound_that_
     assert verdict(claims.claim_3([DCRL_PUSH, far, omega], PUSH)) == "reproduced"
 
 
-def test_claim_3_is_undecided_when_a_baseline_spent_its_budget_with_a_level_open_under_3x():
-    # DCRL: 0.1 at 200, 0.3 at 300, 0.5 at 400. HGG at 3x on each; OMEGA's budget of 1000 ends without 0.3 or 0.5.
+def test_claim_3_is_undecided_when_a_baseline_s_run_ended_with_a_level_open_under_3x():
+    # DCRL: 0.1 at 200, 0.3 at 300, 0.5 at 400. HGG at 3x on each; OMEGA's run ends at 1000 without 0.3 or 0.5.
     hgg = run(PUSH, "hgg", {300: 0.0, 600: 0.1, 900: 0.3, 1200: 0.5})
-    spent = dataclasses.replace(run(PUSH, "omega", {600: 0.1, 1000: 0.2}), budget=1000)
-    lines = claims.claim_3([DCRL_PUSH, hgg, spent], PUSH)
+    ended = dataclasses.replace(run(PUSH, "omega", {600: 0.1, 1000: 0.2}), ended=True)
+    lines = claims.claim_3([DCRL_PUSH, hgg, ended], PUSH)
     assert "0.1: 3.00x, 0.3: >3.33x, 0.5: >2.50x" in lines[3]
-    assert lines[5] == "    its budget is spent at 1,000 env steps without 0.5: deciding needs a run of 1,200"
+    assert lines[5] == "    its run ended at 1,000 env steps without 0.5: deciding needs a run of 1,200 env steps"
     assert verdict(lines) == "undecided within the budget"
-    going = dataclasses.replace(spent, budget=2000)  # the same curve with env steps still to run
+    going = dataclasses.replace(ended, ended=False)  # the same curve with env steps still to run
     assert verdict(claims.claim_3([DCRL_PUSH, hgg, going], PUSH)) == "not yet"
-    quicker = run(PUSH, "hgg", {400: 0.1})  # 2x at 0.1: against the claim, whatever OMEGA's budget
-    assert verdict(claims.claim_3([DCRL_PUSH, quicker, spent], PUSH)) == "not reproduced"
+    quicker = run(PUSH, "hgg", {400: 0.1})  # 2x at 0.1: against the claim, whatever OMEGA's run does
+    assert verdict(claims.claim_3([DCRL_PUSH, quicker, ended], PUSH)) == "not reproduced"
 
 
 def test_claim_3_waits_while_a_level_is_open_under_3x_even_if_the_others_are_decided():
@@ -153,6 +153,15 @@ def test_run_folders_are_read_with_ours_d_apart_and_a_config_from_before_precisi
     )
     assert claims.pick(runs, PUSH, "dcrl") is None
     assert len(skipped) == 1 and skipped[0].startswith(f"left out {broken}:")
+
+
+def test_a_run_has_ended_at_its_folder_s_budget_or_its_stop_at_test_success(tmp_path):
+    schedule = {"total_env_steps": 200, "stop_at_test_success": 0.95}
+    write_run(tmp_path / "budget", {"schedule": schedule}, {100: 0.0, 200: 0.1})
+    write_run(tmp_path / "stopped", {"schedule": schedule}, {100: 0.96})
+    write_run(tmp_path / "going", {"schedule": schedule}, {100: 0.5})
+    runs, _ = claims.read_runs([tmp_path])
+    assert {r.folder.name: r.ended for r in runs} == {"budget": True, "stopped": True, "going": False}
 
 
 def test_a_level_is_reached_where_a_mean_of_tests_in_a_row_first_reaches_it():
