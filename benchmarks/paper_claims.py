@@ -216,7 +216,7 @@ def claim_3(runs: list[RecordedRun], task: str) -> list[str]:
         elif not (ratios or bounds):
             verdicts.append("not yet")
         elif open_levels and run.ended:  # it will never test again: the bound stays under 3x
-            needed = SPEEDUP * max(dcrl.first_reaching(level) or 0 for level in open_levels)  # all reached by DCRL
+            needed = SPEEDUP * run.env_steps / min(bounds[level] for level in open_levels)  # 3x DCRL's furthest
             unreached = ", ".join(f"{level}" for level in open_levels)
             lines.append(
                 f"    its run ended at {run.env_steps:,d} env steps without {unreached}: deciding needs a run of "
