@@ -11,6 +11,7 @@ import dataclasses
 import os
 import signal
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -106,16 +107,26 @@ def test_a_forged_policy_never_pins_the_actors_and_a_restarted_learner_is_follow
         monitor.wait_for("the actor on the learner's weights", following_the_learner, 120, services)
         incarnation = int(learner_incarnation() or 0)
 
+        def sent_until_counted(payload: bytes, name: str) -> Callable[[], bool]:
+            """Puts the forged policy at every poll until the actor counts it: the actor keeps only the newest
+            policy message, so the learner's next broadcast can supersede one copy before the actor takes it."""
+            before = counter(name)
+
+            def counted() -> bool:
+                assert monitor.session is not None
+                monitor.session.put(policy_key, payload)
+                return counter(name) > before
+
+            return counted
+
         # 1. The tester's message: an incarnation of 2**62 (year 146 million), refused and counted.
-        rejected = counter("rejected")
-        monitor.session.put(policy_key, forged_policy(config, 2**62, 0))
-        monitor.wait_for("the forged policy refused", lambda: counter("rejected") > rejected, 30, services)
+        refused = sent_until_counted(forged_policy(config, 2**62, 0), "rejected")
+        monitor.wait_for("the forged policy refused", refused, 30, services)
         assert following_the_learner(), monitor.statuses
 
         # 2. A later incarnation within any clock skew, but no learner is there with it: not followed.
-        kept = counter("policies_kept_over")
-        monitor.session.put(policy_key, forged_policy(config, incarnation + 1, 10**9))
-        monitor.wait_for("the forged policy kept over", lambda: counter("policies_kept_over") > kept, 30, services)
+        kept_over = sent_until_counted(forged_policy(config, incarnation + 1, 10**9), "policies_kept_over")
+        monitor.wait_for("the forged policy kept over", kept_over, 30, services)
         assert following_the_learner(), monitor.statuses
 
         # 3. The live learner's own incarnation with a version it will never reach: its next broadcasts win.
