@@ -12,7 +12,13 @@ its test success first reached each level; then each claim with its verdict:
   so far over DCRL's), which decides the claim only once it is 3 or more; a baseline whose run ended (its folder's
   env-step budget or stop_at_test_success) with a level unreached under 3x cannot decide it, and says how many env
   steps would;
-- claims 1 and 4 need all five tasks; their rows say which runs exist.
+- claim 1, "Ours_E achieves state-of-the-art performances in all environments" and beats Ours_D in all, and claim 4,
+  "OMEGA has lower sample efficiency than other baselines" on FetchSlide and FetchThrowBall: on each task, one run's
+  mean test success over the env steps both runs cover against the other's (the area under its curve, each test
+  standing for the env steps since the one before). A run still going may yet score anything from 0 to 1 on its
+  remaining env steps, up to its budget: the pair is decided once the worst that one run can still do beats the
+  best the other can. A run that stopped at stop_at_test_success keeps its last test for the env steps it skipped.
+  Both claims name every baseline, so a missing run leaves them "not yet" unless a decided pair refutes them.
 
 A verdict is "reproduced", "not reproduced", "not yet" (a run missing or too short to decide) or, for claim 3,
 "undecided within the budget" (every run that could decide it has ended).
@@ -59,7 +65,36 @@ class RecordedRun:
     precision: str
     refit_every_episodes: int
     points: tuple[tuple[int, float], ...]  # (env steps, test success), one per test
+    budget: int  # the env steps its folder's config gives it
     ended: bool = False  # at its folder's budget or stop_at_test_success: it will not test again
+
+    @property
+    def stopped_at_target(self) -> bool:
+        """Ended before its budget: a test reached its stop_at_test_success."""
+        return self.ended and self.env_steps < self.budget
+
+    @property
+    def reach(self) -> float:
+        """The env steps its curve stands for once it ends: its budget, or without end if it stopped at its target
+        (its last test stands for the rest)."""
+        if self.stopped_at_target:
+            return math.inf
+        return self.env_steps if self.ended else max(self.budget, self.env_steps)
+
+    def mean_success(self, horizon: int) -> tuple[float, float]:
+        """The least and most its mean test success over env steps (0, horizon] can be: each test stands for the env
+        steps since the one before; past its last test, the last one if it stopped at its target, else anything
+        from 0 to 1 (a run still going)."""
+        total, before = 0.0, 0
+        for steps, success in self.points:
+            if before >= horizon:
+                break
+            total += success * (min(steps, horizon) - before)
+            before = steps
+        rest = max(horizon - before, 0)
+        if self.stopped_at_target and self.points:
+            return (total + rest * self.points[-1][1]) / horizon, (total + rest * self.points[-1][1]) / horizon
+        return total / horizon, (total + rest) / horizon
 
     @property
     def env_steps(self) -> int:
@@ -111,6 +146,7 @@ def read_run(folder: Path) -> RecordedRun:
         precision=precision,
         refit_every_episodes=config.curriculum.refit_every_episodes,
         points=tuple((int(row["env_steps"]), row["test_success"]) for row in read_metrics(folder)),
+        budget=config.schedule.total_env_steps,
         ended=is_finished(read_progress(folder), config),
     )
 
@@ -256,12 +292,68 @@ def cells(ratios: dict[float, float], bounds: dict[float, float]) -> list[str]:
     return [f"{level:.1f}: {shown[level]}" for level in sorted(shown)]
 
 
-def claim_1_and_4(runs: list[RecordedRun]) -> list[str]:
-    lines = ["claims 1 and 4 (all five tasks): which of their runs exist"]
-    for task in TASKS:
-        present = sorted({f"{r.strategy} s{r.seed} ({r.env_steps:,d})" for r in runs if r.task == task})
-        lines.append(f"  {task}: " + (", ".join(present) if present else "none"))
-    return lines
+BASELINES = ("her", "cher", "mep", "hgg", "omega")
+CLAIM_4_TASKS = ("dcrl/FetchThrowBall-v0", "FetchSlide-v4")
+
+
+def outscores(run: RecordedRun, other: RecordedRun) -> tuple[str, str]:
+    """Whether `run`'s mean test success beats `other`'s over the env steps both stand for: the comparison written
+    out, and "reproduced" (it beats it whatever their remaining tests score), "not reproduced" (it cannot) or
+    "not yet"."""
+    horizon = min(run.reach, other.reach)
+    if math.isinf(horizon):  # both stopped at their target: the longer run's env steps
+        horizon = max(run.env_steps, other.env_steps)
+    if horizon <= 0:
+        return "no test in either run", "not yet"
+    ours, theirs = run.mean_success(int(horizon)), other.mean_success(int(horizon))
+    if ours[0] > theirs[1]:
+        verdict = "reproduced"
+    elif ours[1] <= theirs[0]:
+        verdict = "not reproduced"
+    else:
+        verdict = "not yet"
+    shown = [f"{low:.3f}" if high - low < 5e-4 else f"{low:.3f}-{high:.3f}" for low, high in (ours, theirs)]
+    return f"{shown[0]} against {shown[1]} over {int(horizon):,d} env steps", verdict
+
+
+def claim_1(runs: list[RecordedRun]) -> list[str]:
+    """On every task DCRL's mean test success beats every baseline's and Ours_D's."""
+    title = "claim 1: Ours_E performs best on every task and better than Ours_D (mean test success, Ours_E first)"
+    return against_each(runs, title, TASKS, "dcrl", (*BASELINES, "dcrl-density"), subject_best=True)
+
+
+def claim_4(runs: list[RecordedRun]) -> list[str]:
+    """On FetchSlide and FetchThrowBall every other baseline's mean test success beats OMEGA's."""
+    title = "claim 4: OMEGA is less sample-efficient than the other baselines (mean test success, the baseline first)"
+    return against_each(runs, title, CLAIM_4_TASKS, "omega", BASELINES[:-1], subject_best=False)
+
+
+def against_each(
+    runs: list[RecordedRun], title: str, tasks: Iterable[str], subject: str, rivals: Iterable[str], subject_best: bool
+) -> list[str]:
+    """On each task, `subject`'s run against each rival's (`outscores`): it beats them all (`subject_best`), or
+    they all beat it. A task without the subject's run, or without a rival's, leaves the claim "not yet"."""
+    lines, verdicts = [title], []
+    for task in tasks:
+        ours = pick(runs, task, subject)
+        if ours is None:
+            lines.append(f"  {task}: no {subject} run")
+            verdicts.append("not yet")
+            continue
+        lines.append(f"  {task}, {subject} s0 ({ours.env_steps:,d} env steps):")
+        missing = []
+        for rival in rivals:
+            theirs = pick(runs, task, rival)
+            if theirs is None:
+                missing.append(rival)
+                continue
+            comparison, verdict = outscores(ours, theirs) if subject_best else outscores(theirs, ours)
+            lines.append(f"    {rival}: {comparison}: {verdict}")
+            verdicts.append(verdict)
+        if missing:
+            lines.append(f"    no run: {', '.join(missing)}")
+            verdicts.append("not yet")
+    return [*lines, f"  verdict: {combine(verdicts)}"]
 
 
 def combine(verdicts: list[str]) -> str:
@@ -284,8 +376,15 @@ def main() -> None:
         print(note)
     if not runs:
         parser.error(f"no run folder (config.json and metrics.csv) under {', '.join(map(str, args.roots))}")
-    sections = [runs_table(runs), claim_2(runs), claim_3(runs, PUSH_OBSTACLE), claim_3(runs, PNP_OBSTACLE)]
-    text = "\n\n".join("\n".join(section) for section in [*sections, claim_1_and_4(runs)])
+    sections = [
+        runs_table(runs),
+        claim_1(runs),
+        claim_2(runs),
+        claim_3(runs, PUSH_OBSTACLE),
+        claim_3(runs, PNP_OBSTACLE),
+        claim_4(runs),
+    ]
+    text = "\n\n".join("\n".join(section) for section in sections)
     print(text)
     save(args.out, text)
 

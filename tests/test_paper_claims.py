@@ -24,8 +24,11 @@ spec.loader.exec_module(claims)
 PNP, PUSH = claims.PNP_OBSTACLE, claims.PUSH_OBSTACLE
 
 
-def run(task: str, strategy: str, curve: dict[int, float], refit: int = 1600):
-    return claims.RecordedRun(Path(strategy), task, strategy, 0, "bf16", refit, tuple(sorted(curve.items())))
+def run(task: str, strategy: str, curve: dict[int, float], refit: int = 1600, budget: int | None = None):
+    """A run's curve of tests; its budget, unless given, is its last test's env steps."""
+    points = tuple(sorted(curve.items()))
+    budget = points[-1][0] if budget is None else budget
+    return claims.RecordedRun(Path(strategy), task, strategy, 0, "bf16", refit, points, budget)
 
 
 def verdict(lines: list[str]) -> str:
@@ -174,3 +177,79 @@ def test_a_level_is_reached_where_a_mean_of_tests_in_a_row_first_reaches_it():
     lines = claims.claim_3([DCRL_PUSH, lucky], PUSH)
     # DCRL's 3-test means first reach 0.1 at 300 and 0.3 at 400, HGG's 0.1 at 600 and 0.3 not in its 600 env steps.
     assert lines[2] == "    the same on means of 3 tests in a row: 0.1: 2.00x, 0.3: >1.50x"
+
+
+INAIR, SLIDE, THROW = "dcrl/FetchPnPInAir-v0", "FetchSlide-v4", "dcrl/FetchThrowBall-v0"
+
+
+def test_a_runs_mean_success_weighs_each_test_by_the_env_steps_since_the_one_before_and_bounds_what_is_still_to_run():
+    # Tests at 100 (0.0), 200 (0.4) and 400 (0.6): (0.0 * 100 + 0.4 * 100 + 0.6 * 200) / 400 = 0.4.
+    going = run(PUSH, "her", {100: 0.0, 200: 0.4, 400: 0.6}, budget=800)
+    assert going.mean_success(400) == (0.4, 0.4)
+    assert going.mean_success(300) == ((0.4 * 100 + 0.6 * 100) / 300,) * 2  # a test cut at the horizon
+    # To its budget of 800: 400 env steps to run, which may score anything from 0 to 1.
+    assert going.mean_success(800) == (160 / 800, 560 / 800)
+    # A run that stopped at its target keeps its last test for the env steps it skipped.
+    stopped = dataclasses.replace(going, ended=True)
+    assert stopped.stopped_at_target and stopped.reach == float("inf")
+    assert stopped.mean_success(800) == ((160 + 400 * 0.6) / 800,) * 2
+    at_budget = dataclasses.replace(run(PUSH, "her", {100: 0.0, 200: 0.4}, budget=200), ended=True)
+    assert not at_budget.stopped_at_target and at_budget.reach == 200
+
+
+def five_tasks(dcrl: dict[int, float], her: dict[int, float], budget: int = 400) -> list:
+    """DCRL and HER on every task, each run ended at its budget."""
+    return [
+        dataclasses.replace(run(task, strategy, curve, budget=budget), ended=True)
+        for task in claims.TASKS
+        for strategy, curve in (("dcrl", dcrl), ("her", her))
+    ]
+
+
+def test_claim_1_compares_dcrl_with_every_baseline_on_every_task_and_waits_for_the_missing_ones():
+    runs = five_tasks({200: 0.2, 400: 0.6}, {200: 0.0, 400: 0.5})  # 0.4 against 0.25 on each task
+    lines = claims.claim_1(runs)
+    assert "    her: 0.400 against 0.250 over 400 env steps: reproduced" in lines
+    assert "    no run: cher, mep, hgg, omega, dcrl-density" in lines
+    assert verdict(lines) == "not yet"  # four baselines and Ours_D have not run
+    others = [
+        dataclasses.replace(run(task, rival, {200: 0.1, 400: 0.1}, budget=400), ended=True)
+        for task in claims.TASKS
+        for rival in ("cher", "mep", "hgg", "omega", "dcrl-density")
+    ]
+    assert verdict(claims.claim_1(runs + others)) == "reproduced"
+    # One task where HER scores as well as DCRL refutes it: a tie is not "best".
+    tie = [r for r in runs if not (r.task == SLIDE and r.strategy == "her")]
+    tie.append(dataclasses.replace(run(SLIDE, "her", {200: 0.4, 400: 0.4}, budget=400), ended=True))
+    lines = claims.claim_1(tie + others)
+    assert "    her: 0.400 against 0.400 over 400 env steps: not reproduced" in lines
+    assert verdict(lines) == "not reproduced"
+
+
+def test_claim_1_decides_a_pair_with_runs_still_going_only_once_no_remaining_test_can_change_it():
+    # HGG stopped at its target (0.9 at 200): it stands at 0.9 to 400. DCRL has 200 of its 400 env steps to run.
+    hgg = dataclasses.replace(run(PUSH, "hgg", {100: 0.5, 200: 0.9}, budget=400), ended=True)
+    behind = run(PUSH, "dcrl", {100: 0.0, 200: 0.2}, budget=400)  # at most (0 + 20 + 200) / 400 = 0.55 < 0.8
+    assert claims.outscores(behind, hgg) == ("0.050-0.550 against 0.800 over 400 env steps", "not reproduced")
+    close = run(PUSH, "dcrl", {100: 0.8, 200: 0.9}, budget=400)  # 0.425 to 0.925: could still beat 0.8
+    assert claims.outscores(close, hgg)[1] == "not yet"
+    ahead = run(PUSH, "dcrl", {100: 1.0, 200: 1.0, 300: 1.0}, budget=400)  # 0.75 to 1.0: it may still fall below
+    assert claims.outscores(ahead, hgg)[1] == "not yet"
+    # Both stopped at their targets, at 200: compared over those env steps, HGG at (0.5 + 0.9) / 2.
+    done = dataclasses.replace(run(PUSH, "dcrl", {100: 1.0, 200: 1.0}, budget=400), ended=True)
+    assert claims.outscores(done, hgg) == ("1.000 against 0.700 over 200 env steps", "reproduced")
+
+
+def test_claim_4_is_reproduced_when_every_other_baseline_outscores_omega_on_slide_and_throwball():
+    def ended(task: str, strategy: str, curve: dict[int, float]):
+        return dataclasses.replace(run(task, strategy, curve, budget=400), ended=True)
+
+    baselines = [ended(t, s, {200: 0.2, 400: 0.4}) for t in (SLIDE, THROW) for s in ("her", "cher", "mep", "hgg")]
+    omega = [ended(t, "omega", {200: 0.0, 400: 0.2}) for t in (SLIDE, THROW)]
+    lines = claims.claim_4(baselines + omega)
+    assert "    her: 0.300 against 0.100 over 400 env steps: reproduced" in lines
+    assert verdict(lines) == "reproduced"
+    assert verdict(claims.claim_4(baselines)) == "not yet"  # no OMEGA run
+    assert verdict(claims.claim_4([r for r in baselines if r.strategy != "mep"] + omega)) == "not yet"
+    strong = [ended(t, "omega", {200: 0.5, 400: 0.5}) for t in (SLIDE, THROW)]
+    assert verdict(claims.claim_4(baselines + strong)) == "not reproduced"
