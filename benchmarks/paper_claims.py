@@ -93,7 +93,8 @@ class RecordedRun:
             before = steps
         rest = max(horizon - before, 0)
         if self.stopped_at_target and self.points:
-            return (total + rest * self.points[-1][1]) / horizon, (total + rest * self.points[-1][1]) / horizon
+            carried = (total + rest * self.points[-1][1]) / horizon
+            return carried, carried
         return total / horizon, (total + rest) / horizon
 
     @property
@@ -293,6 +294,7 @@ def cells(ratios: dict[float, float], bounds: dict[float, float]) -> list[str]:
 
 
 BASELINES = ("her", "cher", "mep", "hgg", "omega")
+OMEGAS_RIVALS = ("her", "cher", "mep", "hgg")  # claim 4: "the other baselines"
 CLAIM_4_TASKS = ("dcrl/FetchThrowBall-v0", "FetchSlide-v4")
 
 
@@ -304,7 +306,7 @@ def outscores(run: RecordedRun, other: RecordedRun) -> tuple[str, str]:
     if math.isinf(horizon):  # both stopped at their target: the longer run's env steps
         horizon = max(run.env_steps, other.env_steps)
     if horizon <= 0:
-        return "no test in either run", "not yet"
+        return "no env steps to compare", "not yet"
     ours, theirs = run.mean_success(int(horizon)), other.mean_success(int(horizon))
     if ours[0] > theirs[1]:
         verdict = "reproduced"
@@ -325,14 +327,15 @@ def claim_1(runs: list[RecordedRun]) -> list[str]:
 def claim_4(runs: list[RecordedRun]) -> list[str]:
     """On FetchSlide and FetchThrowBall every other baseline's mean test success beats OMEGA's."""
     title = "claim 4: OMEGA is less sample-efficient than the other baselines (mean test success, the baseline first)"
-    return against_each(runs, title, CLAIM_4_TASKS, "omega", BASELINES[:-1], subject_best=False)
+    return against_each(runs, title, CLAIM_4_TASKS, "omega", OMEGAS_RIVALS, subject_best=False)
 
 
 def against_each(
     runs: list[RecordedRun], title: str, tasks: Iterable[str], subject: str, rivals: Iterable[str], subject_best: bool
 ) -> list[str]:
-    """On each task, `subject`'s run against each rival's (`outscores`): it beats them all (`subject_best`), or
-    they all beat it. A task without the subject's run, or without a rival's, leaves the claim "not yet"."""
+    """On each task, `subject`'s run against each rival's (`outscores`): the claim is that it beats them all
+    (`subject_best`), or that they all beat it, so a pair's "reproduced" means the claimed winner won. A task without
+    the subject's run, or without a rival's, leaves the claim "not yet"."""
     lines, verdicts = [title], []
     for task in tasks:
         ours = pick(runs, task, subject)
@@ -340,7 +343,7 @@ def against_each(
             lines.append(f"  {task}: no {subject} run")
             verdicts.append("not yet")
             continue
-        lines.append(f"  {task}, {subject} s0 ({ours.env_steps:,d} env steps):")
+        lines.append(f"  {task}, {subject} s{ours.seed} ({ours.env_steps:,d} env steps):")
         missing = []
         for rival in rivals:
             theirs = pick(runs, task, rival)

@@ -240,6 +240,18 @@ def test_claim_1_decides_a_pair_with_runs_still_going_only_once_no_remaining_tes
     assert claims.outscores(done, hgg) == ("1.000 against 0.700 over 200 env steps", "reproduced")
 
 
+def test_a_pair_is_compared_over_the_env_steps_the_shorter_of_its_runs_stands_for():
+    # HER ended at its budget of 300; DCRL has 100 of its 400 env steps to run: compared over 300, where both are known.
+    her = dataclasses.replace(run(PUSH, "her", {100: 0.0, 200: 0.0, 300: 0.3}, budget=300), ended=True)
+    dcrl = run(PUSH, "dcrl", {100: 0.0, 200: 0.3, 300: 0.3}, budget=400)
+    assert claims.outscores(dcrl, her) == ("0.200 against 0.100 over 300 env steps", "reproduced")
+    assert claims.outscores(her, dcrl) == ("0.100 against 0.200 over 300 env steps", "not reproduced")
+    # Both stopped at their targets, at 200 and 300: over 300, the first keeping its last test for its last 100.
+    early = dataclasses.replace(run(PUSH, "hgg", {100: 0.4, 200: 0.95}, budget=400), ended=True)
+    late = dataclasses.replace(run(PUSH, "dcrl", {100: 0.0, 200: 0.5, 300: 0.95}, budget=400), ended=True)
+    assert claims.outscores(late, early) == ("0.483 against 0.767 over 300 env steps", "not reproduced")
+
+
 def test_claim_4_is_reproduced_when_every_other_baseline_outscores_omega_on_slide_and_throwball():
     def ended(task: str, strategy: str, curve: dict[int, float]):
         return dataclasses.replace(run(task, strategy, curve, budget=400), ended=True)
