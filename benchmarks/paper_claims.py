@@ -74,6 +74,12 @@ class RecordedRun:
         return self.ended and self.env_steps < self.budget
 
     @property
+    def state(self) -> str:
+        """Ended (at its budget), at target (stopped at its stop_at_test_success) or unfinished (it tests again if
+        resumed)."""
+        return "at target" if self.stopped_at_target else "ended" if self.ended else "unfinished"
+
+    @property
     def reach(self) -> float:
         """The env steps its curve stands for once it ends: its budget, or without end if it stopped at its target
         (its last test stands for the rest)."""
@@ -165,7 +171,8 @@ def method_of(name: str, config: RunConfig) -> str:
 
 def runs_table(runs: list[RecordedRun]) -> list[str]:
     levels = "".join(f"{f'to {level:.1f}':>11}" for level in LEVELS)
-    lines = [f"{'task':<26}{'run':<18}{'env steps':>11}{'precision':>10}{'best':>6}{'last':>6}{levels}  folder"]
+    header = f"{'task':<26}{'run':<18}{'env steps':>11}{'state':>12}{'precision':>10}{'best':>6}{'last':>6}{levels}"
+    lines = [f"{header}  folder"]
     for run in sorted(runs, key=lambda r: (TASKS.index(r.task) if r.task in TASKS else 99, r.strategy, r.seed)):
         reached = "".join(f"{format_steps(run.first_reaching(level)):>11}" for level in LEVELS)
         name = f"{run.strategy} s{run.seed}" + (
@@ -173,11 +180,13 @@ def runs_table(runs: list[RecordedRun]) -> list[str]:
         )
         last = run.points[-1][1] if run.points else math.nan
         lines.append(
-            f"{run.task:<26}{name:<18}{run.env_steps:>11,d}{run.precision:>10}{run.best:>6.2f}{last:>6.2f}{reached}  "
+            f"{run.task:<26}{name:<18}{run.env_steps:>11,d}{run.state:>12}{run.precision:>10}{run.best:>6.2f}"
+            f"{last:>6.2f}{reached}  "
             f"{run.folder}"
         )
-    lines.append("(rN: DCRL's refit interval in episodes; precision: the learner's at the run's end, fp32* from before")
-    lines.append(" the setting existed, when fp32 was the only one)")
+    lines.append("(rN: DCRL's refit interval in episodes; state: ended (at its budget), at target (stopped at its")
+    lines.append(" stop_at_test_success) or unfinished (it tests again if resumed); precision: the learner's at the")
+    lines.append(" run's end, fp32* from before the setting existed, when fp32 was the only one)")
     return lines
 
 

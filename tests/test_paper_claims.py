@@ -165,6 +165,10 @@ def test_a_run_has_ended_at_its_folder_s_budget_or_its_stop_at_test_success(tmp_
     write_run(tmp_path / "going", {"schedule": schedule}, {100: 0.5})
     runs, _ = claims.read_runs([tmp_path])
     assert {r.folder.name: r.ended for r in runs} == {"budget": True, "stopped": True, "going": False}
+    states = {r.folder.name: r.state for r in runs}
+    assert states == {"budget": "ended", "stopped": "at target", "going": "unfinished"}
+    rows = {row.rsplit("/", 1)[-1]: row for row in claims.runs_table(runs)[1 : len(runs) + 1]}
+    assert all(f" {states[name]}  " in rows[name] for name in states)  # the table shows each run's state
 
 
 def test_a_level_is_reached_where_a_mean_of_tests_in_a_row_first_reaches_it():
