@@ -10,8 +10,8 @@ covers 1. Beside it, the share of the achieved goals that fell off the table (th
 Per run it prints the coverage and the fallen share every `--every` env steps, then the env steps at which the
 coverage first reached each level, and each level's env steps over the first run's (give DCRL first):
 
-    python benchmarks/goal_coverage.py runs/paper-hard/dcrl_FetchPushObstacle-v0-{dcrl,hgg,omega}-s0 \
-        --out benchmarks/results/paper_hard/goal_coverage_push_obstacle_s0.txt
+    python benchmarks/goal_coverage.py runs/paper-hard/dcrl_FetchPnPInAir-v0-{dcrl,her}-s0 \
+        --out benchmarks/results/paper_hard/goal_coverage_pnp_inair_s0.txt
 
 The views hold a sample (at most 200 episodes of an epoch, 10 achieved goals of each), so a coverage is an
 estimate; the levels use the first epoch at or above them, as the claims' test levels do.
@@ -81,8 +81,9 @@ def coverage_curve(name: str, views: Sequence[GoalView]) -> CoverageCurve:
 
 
 def level_table(curves: Sequence[CoverageCurve], levels: Sequence[float] = LEVELS) -> list[str]:
-    """Per run, the env steps at which its coverage first reached each level, and those over the first run's
-    (a level the first run reached and another did not: `>` its last env steps over the first run's)."""
+    """Per run, the env steps at which its coverage first reached each level, and those over the first run's. A level
+    that only one of the two reached gives a bound: `>` (the other run's last env steps over the first run's) when
+    the first run reached it, `<` (the other run's over the first run's last) when only the other did."""
     reference = curves[0]
     lines = [f"{'run':<44}" + "".join(f"{f'to {level:.1f}':>12}" for level in levels) + "  (over the first run's)"]
     for curve in curves:
@@ -90,12 +91,15 @@ def level_table(curves: Sequence[CoverageCurve], levels: Sequence[float] = LEVEL
         for level in levels:
             steps, base = curve.first_reaching(level), reference.first_reaching(level)
             reached.append("-" if steps is None else f"{steps:,d}")
-            if base is None or curve is reference:
+            if curve is reference or (steps is None and base is None):
                 continue
-            last = curve.env_steps[-1] if curve.env_steps else 0
-            ratios.append(
-                f"{level:.1f}: {steps / base:.2f}x" if steps is not None else f"{level:.1f}: >{last / base:.2f}x"
-            )
+            if steps is not None and base is not None:
+                ratio = f"{steps / base:.2f}x"
+            elif base is not None:
+                ratio = f">{curve.env_steps[-1] / base:.2f}x"
+            else:
+                ratio = f"<{steps / reference.env_steps[-1]:.2f}x"
+            ratios.append(f"{level:.1f}: {ratio}")
         lines.append(f"{curve.name:<44}" + "".join(f"{cell:>12}" for cell in reached) + "  " + ", ".join(ratios))
     return lines
 

@@ -34,10 +34,11 @@ def view(achieved, desired, below=(), env_steps: int = 20_000, env_id: str = "Fe
 
 def test_coverage_counts_the_desired_goals_an_achieved_goal_came_within_the_distance_of():
     desired = [[1.0, 1.0, 0.5], [2.0, 1.0, 0.5], [3.0, 1.0, 0.5], [4.0, 1.0, 0.5]]
-    # 0.03 from the first, 0.05 from the second (inclusive), 0.06 from the third, nothing near the fourth.
-    achieved = [[1.03, 1.0, 0.5], [2.0, 1.05, 0.5], [3.0, 1.0, 0.56]]
-    assert goal_coverage.coverage(view(achieved, desired), 0.05) == pytest.approx(0.5)
-    assert goal_coverage.coverage(view(achieved, desired), 0.07) == pytest.approx(0.75)
+    # 0.03 from the first, exactly 0.0625 from the second (a distance float32 holds exactly: within, inclusive),
+    # 0.07 from the third, nothing near the fourth.
+    achieved = [[1.03, 1.0, 0.5], [2.0, 1.0625, 0.5], [3.0, 1.0, 0.57]]
+    assert goal_coverage.coverage(view(achieved, desired), 0.0625) == pytest.approx(0.5)
+    assert goal_coverage.coverage(view(achieved, desired), 0.08) == pytest.approx(0.75)
     # A goal reached off the table counts as reached: where the object went, not whether it stayed up.
     assert goal_coverage.coverage(view([], desired, below=[[4.0, 1.0, 0.5]]), 0.05) == pytest.approx(0.25)
     assert goal_coverage.coverage(view([], desired), 0.05) == 0.0
@@ -70,14 +71,17 @@ def curve(name: str, coverage: dict[int, float]) -> object:
 def test_the_levels_read_the_first_epoch_at_or_above_them_and_compare_with_the_first_run():
     first = curve("dcrl", {100: 0.05, 200: 0.1, 300: 0.2, 400: 0.5})
     slower = curve("hgg", {100: 0.0, 200: 0.0, 300: 0.0, 400: 0.1, 500: 0.3, 600: 0.3})
+    higher = curve("omega", {100: 0.0, 200: 0.0, 300: 0.9})
     assert first.first_reaching(0.1) == 200
     assert first.first_reaching(0.3) == 400
     assert first.first_reaching(0.9) is None
-    rows = goal_coverage.level_table([first, slower], levels=(0.1, 0.5, 0.9))
+    rows = goal_coverage.level_table([first, slower, higher], levels=(0.1, 0.5, 0.9))
     assert rows[1].split()[:4] == ["dcrl", "200", "400", "-"]
-    # 0.1 at 400 over 200; 0.5 never, by 600 (its last epoch) over 400; 0.9 unread: the first run never got there.
+    # 0.1 at 400 over 200; 0.5 never, by 600 (its last epoch) over 400: above 1.5x; 0.9 neither run reached.
     assert rows[2].split()[:4] == ["hgg", "400", "-", "-"]
     assert rows[2].endswith("0.1: 2.00x, 0.5: >1.50x")
+    # 0.9 reached at 300 where the first run never got there by 400: below 0.75x.
+    assert rows[3].endswith("0.1: 1.50x, 0.5: 0.75x, 0.9: <0.75x")
 
 
 def test_the_command_prints_each_run_and_refuses_runs_of_two_tasks(tmp_path, capsys):
@@ -92,6 +96,11 @@ def test_the_command_prints_each_run_and_refuses_runs_of_two_tasks(tmp_path, cap
     assert "push" in text and "20,000" in text and "40,000" in text
     # Its coverage: 0.5 at 20,000 env steps, 1.0 at 40,000.
     assert text.splitlines()[1].split() == ["push", "20,000", "20,000", "20,000", "40,000"]
+    # --every picks the rows of the curve: those at its multiples, and the last.
+    save_goal_view(view([], desired, env_steps=60_000), push)
+    goal_coverage.main([str(push), "--every", "40000", "--out", str(out)])
+    series = out.read_text().split("\n\n")[1].splitlines()
+    assert [row.split()[0] for row in series[2:]] == ["40,000", "60,000"]
     with pytest.raises(SystemExit, match="one task"):
         goal_coverage.main([str(push), str(other)])
     with pytest.raises(SystemExit, match="no goal views"):
