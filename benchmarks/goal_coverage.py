@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 from common import save
+from scipy.spatial.distance import cdist
 
 from dcrl.core.envs import task_spec
 from dcrl.core.goal_scatter import GoalView, load_goal_views
@@ -40,11 +41,7 @@ def coverage(view: GoalView, distance: float) -> float:
     desired = view.desired_goals.astype(np.float64)
     if len(achieved) == 0 or len(desired) == 0:
         return 0.0
-    nearest = np.full(len(desired), np.inf)
-    for start in range(0, len(achieved), 1024):  # bounded memory: desired x 1024 distances at a time
-        chunk = achieved[start : start + 1024]
-        gaps = np.linalg.norm(desired[:, None, :] - chunk[None, :, :], axis=-1)
-        nearest = np.minimum(nearest, gaps.min(axis=1))
+    nearest = cdist(desired, achieved).min(axis=1)  # at most 200 x 2,000 distances a view
     return float(np.mean(nearest <= distance))
 
 

@@ -45,10 +45,10 @@ def test_coverage_counts_the_desired_goals_an_achieved_goal_came_within_the_dist
     assert goal_coverage.coverage(view(achieved, []), 0.05) == 0.0
 
 
-def test_coverage_is_the_same_across_its_chunks_of_achieved_goals():
+def test_coverage_agrees_with_every_distance_computed_by_hand_on_many_goals():
     rng = np.random.default_rng(0)
     desired = rng.uniform(0, 1, (50, 3))
-    achieved = rng.uniform(0, 1, (2500, 3))  # three chunks of 1,024
+    achieved = rng.uniform(0, 1, (2500, 3))
     gaps = np.linalg.norm(desired[:, None, :] - achieved[None, :, :].astype(np.float32), axis=-1).min(axis=1)
     expected = np.mean(gaps <= 0.05)
     assert 0.0 < expected < 1.0
